@@ -1,0 +1,25 @@
+"""The encoder node's firmware behaviour: quantise the true cart position and pendulum angle to counts."""
+
+from __future__ import annotations
+
+import math
+
+from hil.params import Encoders
+
+COUNT_BITS = 24  # the EncoderSample's count fields (the DBC); hardware counters wrap at this width
+
+
+def wrap_signed(value: int, bits: int = COUNT_BITS) -> int:
+    """``value`` wrapped into the signed range of ``bits`` bits, as a hardware counter does."""
+    half = 1 << (bits - 1)
+    return ((value + half) % (1 << bits)) - half
+
+
+def to_counts(enc: Encoders, x: float, theta: float) -> tuple[int, int]:
+    """(cart counts, pendulum counts) an ideal incremental encoder reads at x [m], theta [rad].
+
+    The inverse of the calibration x = sign * counts * res + offset, floored to whole counts.
+    """
+    cart = math.floor((x - enc.cart_offset_m) / (enc.cart_sign * enc.cart_m_per_count))
+    pend = math.floor((theta - enc.pend_offset_rad) / (enc.pend_sign * enc.pend_rad_per_count))
+    return wrap_signed(cart), wrap_signed(pend)

@@ -1,0 +1,124 @@
+"""The simulated rig: plant + encoder node + motor driver node on one FrameIO, driven by passed-in time.
+
+``tick(now)`` integrates the physics up to ``now`` under the voltage the driver applies, then lets each
+node send what is due; ``handle(frame, now)`` integrates up to the frame's arrival and hands it to the
+driver, so a command acts from the moment it arrives. ``run_realtime`` is the rig's own loop for a
+real bus; the lock-step orchestrator in :mod:`hil.sim` calls ``tick`` and ``poll`` directly.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Callable
+from typing import Any
+
+from firmware_sim.driver import MotorDriver
+from firmware_sim.nodes import DriverNode, EncoderNode
+from firmware_sim.plant import Plant
+from hil.bus import Frame, FrameIO
+from hil.params import RigParams
+from hil.protocol import Codec, default_codec
+
+
+class Rig:
+    """The whole simulated rig on one bus. Times [s] are on the caller's clock."""
+
+    def __init__(
+        self,
+        p: RigParams,
+        io: FrameIO,
+        *,
+        codec: Codec | None = None,
+        theta0: float = 0.0,
+        x0: float = 0.0,
+        disturbance_std: float = 0.0,
+        seed: int = 0,
+        t0: float = 0.0,
+    ) -> None:
+        self.p = p
+        self.io = io
+        self.codec = codec or default_codec()
+        self.plant = Plant(p, theta0=theta0, x0=x0)
+        self.plant.s.t = t0
+        self.driver = MotorDriver(p.driver)
+        self.encoder_node = EncoderNode(io, self.codec, p.encoders)
+        self.driver_node = DriverNode(io, self.codec, self.driver)
+        for periodic in (self.encoder_node.sample_due, self.encoder_node.heartbeat_due,
+                         self.driver_node.status_due, self.driver_node.heartbeat_due):
+            periodic.next = t0
+        self.disturbance_std = disturbance_std
+        self._rng = random.Random(seed)
+        self._disturbance = 0.0
+        self.on_sample: Callable[[float], None] | None = None
+
+    @property
+    def t(self) -> float:
+        """The plant's time [s]."""
+        return self.plant.s.t
+
+    def advance_to(self, now: float) -> None:
+        """Integrate the physics up to ``now`` [s] with the driver's present output."""
+        dt = now - self.plant.s.t
+        if dt > 0:
+            v = self.driver.output(self.plant.s.at_stop)
+            self.plant.advance(dt, v, self._disturbance)
+            self.plant.s.t = now  # no drift from summing substeps
+
+    def tick(self, now: float) -> None:
+        """Advance to ``now``, run the driver's watchdog and send every frame that is due."""
+        self.advance_to(now)
+        s = self.plant.s
+        self.driver_node.tick(now, s.current, s.at_stop)
+        if self.encoder_node.tick(now, s.x, s.theta):
+            if self.disturbance_std > 0:
+                self._disturbance = self._rng.gauss(0.0, self.disturbance_std)
+            if self.on_sample is not None:
+                self.on_sample(now)
+
+    def handle(self, frame: Frame, now: float) -> str:
+        """A received frame at ``now``: integrate up to it, then let the driver node take it."""
+        self.advance_to(now)
+        return self.driver_node.on_frame(frame, now)
+
+    def poll(self, now: float) -> int:
+        """Take every frame waiting on the bus at ``now``; returns how many."""
+        n = 0
+        while (frame := self.io.recv(0.0)) is not None:
+            self.handle(frame, now)
+            n += 1
+        return n
+
+    def next_due(self) -> float:
+        """The earliest time a node has something to send [s]."""
+        return min(self.encoder_node.sample_due.next, self.encoder_node.heartbeat_due.next,
+                   self.driver_node.status_due.next, self.driver_node.heartbeat_due.next)
+
+    def stats(self) -> dict[str, Any]:
+        """Frames sent and received per kind, driver counters, plant events."""
+        return {
+            "sent": dict(self.encoder_node.sent + self.driver_node.sent),
+            "received": dict(self.driver_node.stats),
+            "driver": {"accepted": self.driver.accepted, "rejected": self.driver.rejected,
+                       "watchdog_trips": self.driver.trips, "enabled": self.driver.enabled},
+            "end_stop_impacts": self.plant.s.impacts,
+            "io": dict(self.io.stats),
+        }
+
+
+def run_realtime(rig: Rig, clock: Any, *, until: float | None = None, should_stop: Callable[[], bool] = lambda: False,
+                 rx_wait_max: float = 0.005) -> None:
+    """The rig's own loop on a real bus: wake for each frame or the next due send, whichever is first.
+
+    ``clock`` has ``now()``; waiting happens inside the bus's ``recv(timeout)``.
+    """
+    while not should_stop():
+        now = clock.now()
+        if until is not None and now >= until:
+            return
+        wait = min(max(0.0, rig.next_due() - now), rx_wait_max)
+        frame = rig.io.recv(wait)
+        now = clock.now()
+        if frame is not None:
+            rig.handle(frame, now)
+        if now >= rig.next_due():
+            rig.tick(now)

@@ -1,0 +1,174 @@
+"""Transport: opening a python-can bus the way python-can's own tools do, and a narrow frame I/O on it.
+
+``add_bus_arguments`` / ``bus_from_args`` give every command the same options (``-i/--interface``,
+``-c/--channel``, ``-b/--bitrate``, ``--fd``, ``--data-bitrate``, ``--bus-kwargs k=v``,
+``--ignore-config``). :class:`FrameIO` is the only thing the nodes and the controller see of a bus:
+``send(id, data) -> bool`` and ``recv(timeout) -> Frame | None``. It never raises in the real-time
+path: errors are counted and reported as status values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from hil.errors import BusError
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One received frame: arbitration ID, payload, receive timestamp [s], and whether it is an error frame."""
+
+    arbitration_id: int
+    data: bytes
+    timestamp: float
+    is_error_frame: bool = False
+    is_remote_frame: bool = False
+    is_extended_id: bool = False
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser, *, default_interface: str | None = None,
+                      default_channel: str | None = None) -> None:
+    """Add python-can-style bus options to ``parser``."""
+    g = parser.add_argument_group("CAN bus (python-can conventions)")
+    g.add_argument("-i", "--interface", default=default_interface,
+                   help="python-can interface: socketcan, virtual, slcan, pcan, kvaser, gs_usb, udp_multicast, ...")
+    g.add_argument("-c", "--channel", default=default_channel, help="channel, e.g. vcan0, can0, /dev/ttyACM0")
+    g.add_argument("-b", "--bitrate", type=int, default=None, help="bitrate [bit/s] where the backend sets it")
+    g.add_argument("--fd", action="store_true", help="CAN FD")
+    g.add_argument("--data-bitrate", type=int, default=None, help="CAN FD data-phase bitrate [bit/s]")
+    g.add_argument("--bus-kwargs", metavar="KEY=VALUE", action="append", default=[],
+                   help="extra backend arguments (repeatable); values are Python literals or strings")
+    g.add_argument("--ignore-config", action="store_true",
+                   help="ignore python-can config files and CAN_* variables (hermetic runs)")
+
+
+def parse_bus_kwargs(items: list[str]) -> dict[str, Any]:
+    """``["a=1", "b=x"]`` -> ``{"a": 1, "b": "x"}``; :class:`BusError` on a malformed item."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise BusError(f"--bus-kwargs {item!r}: expected KEY=VALUE")
+        try:
+            out[key.strip()] = ast.literal_eval(raw)
+        except (ValueError, SyntaxError):
+            out[key.strip()] = raw
+    return out
+
+
+def open_bus(
+    interface: str | None,
+    channel: str | None,
+    *,
+    bitrate: int | None = None,
+    fd: bool = False,
+    data_bitrate: int | None = None,
+    ignore_config: bool = False,
+    receive_own_messages: bool = False,
+    can_filters: list[dict[str, int]] | None = None,
+    **kwargs: Any,
+) -> can.BusABC:
+    """Open a python-can bus; :class:`BusError` with a clear message when it cannot be had."""
+    config: dict[str, Any] = dict(kwargs)
+    if interface is not None:
+        config["interface"] = interface
+    if channel is not None:
+        config["channel"] = channel
+    if bitrate is not None:
+        config["bitrate"] = bitrate
+    if fd:
+        config["fd"] = True
+    if data_bitrate is not None:
+        config["data_bitrate"] = data_bitrate
+    if can_filters is not None:
+        config["can_filters"] = can_filters
+    config["receive_own_messages"] = receive_own_messages
+    if interface is None and ignore_config:
+        raise BusError("no --interface given (and --ignore-config forbids python-can's config files)")
+    try:
+        return can.Bus(ignore_config=ignore_config, **config)
+    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError, TypeError) as err:
+        where = f"{config.get('interface', '<config>')}:{config.get('channel', '<config>')}"
+        hint = ""
+        if config.get("interface") == "socketcan":
+            hint = (" (is the interface up? on Linux: tools/vcan-up for a virtual bus, or "
+                    "'ip link set can0 up type can bitrate 1000000' for an adapter)")
+        raise BusError(f"cannot open CAN bus {where}: {err}{hint}") from err
+
+
+def bus_from_args(args: argparse.Namespace, *, can_filters: list[dict[str, int]] | None = None,
+                  receive_own_messages: bool = False) -> can.BusABC:
+    """Open the bus described by :func:`add_bus_arguments` options."""
+    return open_bus(
+        args.interface, args.channel, bitrate=args.bitrate, fd=args.fd, data_bitrate=args.data_bitrate,
+        ignore_config=args.ignore_config, receive_own_messages=receive_own_messages,
+        can_filters=can_filters, **parse_bus_kwargs(args.bus_kwargs),
+    )
+
+
+def id_filters(ids: list[int]) -> list[dict[str, int]]:
+    """Exact-match python-can filters (kernel filters on socketcan) for 11-bit ``ids``."""
+    return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(set(ids))]
+
+
+class FrameIO:
+    """Frames in and out of one python-can bus, with counters; never raises from send/recv.
+
+    ``stats`` counts ``tx``, ``tx_error``, ``rx``, ``rx_error_frames`` and ``rx_fault`` (the backend
+    failed during receive); ``last_error`` keeps the last backend error text.
+    """
+
+    def __init__(self, bus: can.BusABC, *, time_source: Any = None) -> None:
+        self.bus = bus
+        self.stats: Counter[str] = Counter()
+        self.last_error: str | None = None
+        self._time_source = time_source
+
+    def send(self, arbitration_id: int, data: bytes) -> bool:
+        """Send one classic 11-bit data frame; False (and counted) when the backend refuses it."""
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        try:
+            self.bus.send(msg, timeout=0.001)
+        except (can.CanError, OSError, ValueError) as err:
+            self.stats["tx_error"] += 1
+            self.last_error = f"send 0x{arbitration_id:03X}: {err}"
+            return False
+        self.stats["tx"] += 1
+        return True
+
+    def recv(self, timeout: float = 0.0) -> Frame | None:
+        """The next received frame, or None after ``timeout`` [s] (0: poll)."""
+        try:
+            msg = self.bus.recv(timeout=timeout)
+        except (can.CanError, OSError, ValueError) as err:
+            self.stats["rx_fault"] += 1
+            self.last_error = f"recv: {err}"
+            return None
+        if msg is None:
+            return None
+        self.stats["rx"] += 1
+        if msg.is_error_frame:
+            self.stats["rx_error_frames"] += 1
+        ts = self._time_source() if self._time_source is not None else msg.timestamp
+        return Frame(msg.arbitration_id, bytes(msg.data), ts, msg.is_error_frame, msg.is_remote_frame,
+                     msg.is_extended_id)
+
+    def state(self) -> str:
+        """The bus state as python-can reports it (``active``, ``passive``, ``error``/bus-off)."""
+        try:
+            return self.bus.state.name.lower()
+        except (AttributeError, NotImplementedError, can.CanError, OSError):
+            return "unknown"
+
+    def shutdown(self) -> None:
+        """Release the bus; safe to call twice."""
+        try:
+            self.bus.shutdown()
+        except Exception:
+            pass

@@ -1,0 +1,71 @@
+"""The controller process's cycle: read -> update -> write on a :class:`RigInterface`, with telemetry.
+
+Used alike by ``hil run`` (real clock, any bus) and ``hil sim`` (virtual bus, real or simulated clock).
+``safe_stop`` sends 0 V / disable; it is what every exit path calls.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from hil.controller import Controller, Mode
+from hil.protocol import Heartbeat, NodeState
+from hil.rig_io import RigInterface
+from hil.telemetry import Telemetry
+
+_NODE_STATE = {Mode.IDLE: NodeState.IDLE, Mode.ARMED: NodeState.ARMED, Mode.BALANCING: NodeState.ACTIVE,
+               Mode.STOPPED: NodeState.STOPPED, Mode.FAULT: NodeState.FAULT}
+
+
+class ControlNode:
+    """One controller on one bus; ``cycle(t, dt)`` is a whole control period's work."""
+
+    def __init__(self, rig: RigInterface, controller: Controller, *, heartbeat_period: float = 0.1,
+                 timer: Callable[[], float] = time.perf_counter, record: bool = True) -> None:
+        self.rig = rig
+        self.ctl = controller
+        self.telemetry = Telemetry()
+        self.heartbeat_period = heartbeat_period
+        self._next_heartbeat: float | None = None
+        self._hb_counter = 0
+        self.timer = timer
+        self.record = record
+        self.last_reading = None
+
+    def cycle(self, t: float, dt: float) -> Mode:
+        """Read the bus, estimate and supervise, compute the command, write it; returns the mode."""
+        timer = self.timer
+        c0 = timer()
+        r = self.rig.read(t)
+        c1 = timer()
+        ctl = self.ctl
+        ctl.estimate(r)
+        ctl.supervise(t, r)
+        c2 = timer()
+        cmd = ctl.control()
+        ctl.finish()
+        c3 = timer()
+        self.rig.write(t, cmd.voltage, cmd.enable, cmd.sample_ref)
+        c4 = timer()
+        self.last_reading = r
+        if self._next_heartbeat is None or t >= self._next_heartbeat:
+            self.rig.send_heartbeat(Heartbeat("hil", _NODE_STATE[ctl.mode], self._hb_counter))
+            self._hb_counter = (self._hb_counter + 1) % 256
+            self._next_heartbeat = t + self.heartbeat_period
+        if self.record:
+            est = ctl.estimator.state
+            age = t - r.sample_time if r.sample_time is not None else float("nan")
+            self.telemetry.append((
+                t, int(ctl.mode), r.theta if r.sample else float("nan"), r.x if r.sample else float("nan"),
+                est[0], est[1], est[2], est[3], cmd.voltage, float(cmd.enable),
+                r.sample.counter if r.sample else -1, age, c1 - c0, c2 - c1, c3 - c2, c4 - c3,
+            ))
+        return ctl.mode
+
+    def safe_stop(self, t: float, reason: str = "stop requested", repeats: int = 3) -> None:
+        """Stop (unless already faulted) and send 0 V / disable ``repeats`` times."""
+        self.ctl.stop(reason)
+        for _ in range(repeats):
+            self.rig.write(t, 0.0, False, self.ctl.last_sample_ref)
+        self.rig.send_heartbeat(Heartbeat("hil", _NODE_STATE[self.ctl.mode], self._hb_counter))

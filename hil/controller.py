@@ -1,0 +1,174 @@
+"""One control cycle and the controller's state machine. Pure logic: no bus, no sleeping, no wall clock.
+
+``Controller.update(t, dt, reading) -> Command`` takes what the hardware interface read and returns
+what it must write. States:
+
+    IDLE       bus up, no encoder data yet: 0 V, disabled
+    ARMED      data fresh, waiting for |theta| < catch angle and |x| < x_max: 0 V, disabled
+    BALANCING  u = -K x_hat, clamped to the driver limit, enabled
+    STOPPED    asked to stop (end of run, SIGINT/SIGTERM): 0 V, disabled
+    FAULT      a limit, stale data, a driver fault, bus errors or a foreign command: 0 V, disabled
+
+Disabled commands (``enable=False``) are sent in every state but BALANCING: they feed the driver's
+watchdog and re-arm it, so a later ``enable=True`` is obeyed.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hil.design import Design
+from hil.estimator import StateEstimator
+from hil.params import RigParams
+from hil.rig_io import Reading
+
+
+class Mode(enum.IntEnum):
+    """Controller states (values match the heartbeat's NodeState where they overlap)."""
+
+    IDLE = 1
+    ARMED = 2
+    BALANCING = 3
+    STOPPED = 4
+    FAULT = 5
+
+
+@dataclass(slots=True)
+class Command:
+    """What to write this cycle: voltage [V], enable, the counter of the sample it answers."""
+
+    voltage: float
+    enable: bool
+    sample_ref: int = 0
+
+
+@dataclass(frozen=True)
+class Supervision:
+    """Supervision settings [rad, m, s]; ``max_bus_errors`` per run before a safe stop."""
+
+    theta_max: float
+    x_max: float
+    catch_angle: float
+    stale_time: float
+    v_limit: float
+    max_bus_errors: int = 10
+
+    @classmethod
+    def from_params(cls, p: RigParams) -> Supervision:
+        """Supervision from the rig's limits and driver."""
+        lim = p.limits
+        return cls(theta_max=lim.theta_max, x_max=lim.x_max, catch_angle=lim.catch_angle,
+                   stale_time=lim.stale_time, v_limit=p.driver.v_limit)
+
+
+class Controller:
+    """LQR on a Kalman estimate, with the supervision state machine."""
+
+    def __init__(self, design: Design, supervision: Supervision, *, auto_arm: bool = True) -> None:
+        if design.model.input != "voltage":
+            raise ValueError(f"the controller drives a motor: it needs a voltage-input design, not {design.model.input}")
+        self.design = design
+        self.sup = supervision
+        self.K = np.asarray(design.K_d, dtype=float).ravel()
+        self.k = tuple(float(v) for v in self.K)
+        self.estimator = StateEstimator(design)
+        self.mode = Mode.IDLE
+        self.auto_arm = auto_arm
+        self.reason = ""
+        self.fault_time: float | None = None
+        self.balance_start: float | None = None
+        self.u = 0.0
+        self.bus_errors = 0
+        self.last_sample_ref = 0
+
+    # -- transitions -----------------------------------------------------------------------------
+    def arm(self) -> None:
+        """Allow catching: IDLE -> ARMED once data are fresh."""
+        self.auto_arm = True
+
+    def stop(self, reason: str = "stop requested") -> None:
+        """Safe stop on request (not a fault)."""
+        if self.mode not in (Mode.FAULT, Mode.STOPPED):
+            self.mode = Mode.STOPPED
+            self.reason = reason
+
+    def _fault(self, t: float, reason: str) -> None:
+        if self.mode != Mode.FAULT:
+            self.mode = Mode.FAULT
+            self.reason = reason
+            self.fault_time = t
+
+    # -- one cycle -------------------------------------------------------------------------------
+    def supervise(self, t: float, r: Reading) -> None:
+        """Check limits, freshness, driver and bus; move the state machine. Pure bookkeeping."""
+        self.bus_errors += r.bus_errors
+        if self.mode in (Mode.FAULT, Mode.STOPPED):
+            return
+        if r.foreign_commands:
+            self._fault(t, f"foreign node sending on the motor command ID ({r.foreign_commands} frames)")
+            return
+        if self.bus_errors > self.sup.max_bus_errors:
+            self._fault(t, f"bus errors ({self.bus_errors})")
+            return
+        fresh = r.last_sample_time is not None and t - r.last_sample_time <= self.sup.stale_time
+        if self.mode == Mode.IDLE:
+            if fresh and self.auto_arm:
+                self.mode = Mode.ARMED
+            return
+        if not fresh:
+            age = math.inf if r.last_sample_time is None else t - r.last_sample_time
+            self._fault(t, f"encoder data stale ({age * 1e3:.1f} ms > {self.sup.stale_time * 1e3:.0f} ms)")
+            return
+        theta, _, x, _ = self.estimator.state
+        if self.mode == Mode.ARMED:
+            if abs(theta) < self.sup.catch_angle and abs(x) < self.sup.x_max:
+                self.mode = Mode.BALANCING
+                self.balance_start = t
+            return
+        # BALANCING
+        if r.sample is not None:
+            theta, x = r.theta, r.x
+        if abs(theta) > self.sup.theta_max:
+            self._fault(t, f"angle limit: |theta| = {abs(theta):.3f} rad > {self.sup.theta_max} rad")
+        elif abs(x) > self.sup.x_max:
+            self._fault(t, f"cart limit: |x| = {abs(x):.3f} m > {self.sup.x_max} m")
+        elif r.status is not None and (r.status.fault_latched or r.status.watchdog_tripped) and \
+                self.balance_start is not None and r.status_time is not None and r.status_time > self.balance_start:
+            self._fault(t, "motor driver reports " + ("a fault" if r.status.fault_latched else "a watchdog trip"))
+
+    def estimate(self, r: Reading) -> None:
+        """Kalman measurement update with a new sample; a missing sample is a predict-only step."""
+        if r.sample is not None:
+            self.estimator.update(r.theta, r.x)
+            self.last_sample_ref = r.sample.counter
+        else:
+            self.estimator.skip_update()
+
+    def control(self) -> Command:
+        """u = -K x_hat, clamped to the driver limit, in BALANCING; 0 V, disabled otherwise."""
+        if self.mode != Mode.BALANCING:
+            self.u = 0.0
+            return Command(0.0, False, self.last_sample_ref)
+        x0, x1, x2, x3 = self.estimator.state
+        k0, k1, k2, k3 = self.k
+        u = -(k0 * x0 + k1 * x1 + k2 * x2 + k3 * x3)
+        limit = self.sup.v_limit
+        u = max(-limit, min(limit, u)) if math.isfinite(u) else 0.0
+        self.u = u
+        return Command(u, True, self.last_sample_ref)
+
+    def finish(self) -> None:
+        """Time update of the estimator with the input that was applied."""
+        self.estimator.predict(self.u)
+
+    def update(self, t: float, dt: float, r: Reading) -> Command:
+        """The whole cycle at time t [s] with period dt [s]: estimate, supervise, control, predict."""
+        self.estimate(r)
+        self.supervise(t, r)
+        cmd = self.control()
+        self.finish()
+        return cmd

@@ -1,0 +1,347 @@
+"""The rig's parameter set: frozen dataclasses in SI units, built-in presets, TOML loading.
+
+Angles in radians, lengths in metres, masses in kilograms, voltages in volts, times in seconds.
+Every derived quantity (force per volt, back-EMF damping, reflected rotor mass) is a property
+computed here, in one place, from the primary figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from hil.errors import ParamsError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+
+@dataclass(frozen=True)
+class CartPole:
+    """Mechanics of the cart and pendulum (the seeds' symbols).
+
+    M: cart mass [kg]; m: pendulum mass [kg]; l: pivot to the pendulum's centre of mass [m];
+    J: pendulum inertia about its centre of mass [kg m^2]; b: cart viscous friction [N s/m];
+    g: gravity [m/s^2].
+    """
+
+    M: float
+    m: float
+    l: float  # noqa: E741 - the seeds' symbol
+    J: float
+    b: float = 0.0
+    g: float = 9.81
+
+    @staticmethod
+    def uniform_rod_inertia(m: float, l: float) -> float:  # noqa: E741
+        """Inertia [kg m^2] about its centre of a uniform rod of mass m and half-length l: m(2l)^2/12."""
+        return m * (2.0 * l) ** 2 / 12.0
+
+
+@dataclass(frozen=True)
+class Drive:
+    """The DC torque motor, gearbox and belt pulley that push the cart.
+
+    R: armature resistance [ohm]; L: armature inductance [H] (0 = ignore); Kt: torque constant
+    [N m/A]; Ke: back-EMF constant [V s/rad]; gear_ratio: motor turns per pulley turn [-];
+    pulley_radius [m]; rotor_inertia [kg m^2].
+    """
+
+    R: float = 2.6
+    L: float = 180e-6
+    Kt: float = 0.00767
+    Ke: float = 0.00767
+    gear_ratio: float = 3.71
+    pulley_radius: float = 6.35e-3
+    rotor_inertia: float = 3.9e-7
+
+    @property
+    def force_per_volt(self) -> float:
+        """Stall force per volt at the cart [N/V]: Kg Kt / (R r)."""
+        return self.gear_ratio * self.Kt / (self.R * self.pulley_radius)
+
+    @property
+    def back_emf_damping(self) -> float:
+        """Viscous damping the back-EMF adds at the cart [N s/m]: Kg^2 Kt Ke / (R r^2)."""
+        return self.gear_ratio**2 * self.Kt * self.Ke / (self.R * self.pulley_radius**2)
+
+    @property
+    def reflected_mass(self) -> float:
+        """Rotor inertia seen as extra cart mass [kg]: Jm Kg^2 / r^2."""
+        return self.rotor_inertia * self.gear_ratio**2 / self.pulley_radius**2
+
+
+@dataclass(frozen=True)
+class Driver:
+    """The motor driver node: v_limit [V] (symmetric clamp), watchdog [s] without a valid command."""
+
+    v_limit: float = 10.0
+    watchdog: float = 0.05
+    counter_max_gap: int = 3
+
+
+@dataclass(frozen=True)
+class Encoders:
+    """Encoder resolutions and the calibration from counts to SI.
+
+    x = cart_sign * counts * cart_m_per_count + cart_offset_m
+    theta = pend_sign * counts * pend_rad_per_count + pend_offset_rad
+    theta is measured from upright, positive when the pendulum's top leans towards +x.
+    """
+
+    cart_m_per_count: float = 22.75e-6
+    pend_rad_per_count: float = 2.0 * math.pi / 4096
+    cart_sign: int = 1
+    pend_sign: int = 1
+    cart_offset_m: float = 0.0
+    pend_offset_rad: float = 0.0
+    rate: float = 1000.0
+
+
+@dataclass(frozen=True)
+class Track:
+    """The track: total travel [m]; the hard end stops are at +-length/2 from the centre."""
+
+    length: float = 0.814
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The controller's supervision limits.
+
+    theta_max [rad] and x_max [m]: beyond them the controller safe-stops; catch_angle [rad]:
+    balancing starts only within it; stale_time [s]: encoder data older than this is a fault.
+    """
+
+    theta_max: float = 0.6
+    x_max: float = 0.30
+    catch_angle: float = 0.3
+    stale_time: float = 0.02
+
+
+@dataclass(frozen=True)
+class Control:
+    """The LQR design: Q diagonal and R on [theta, theta_dot, x, x_dot], loop rate [Hz], input kind."""
+
+    q: tuple[float, float, float, float] = (250.0, 0.0, 10.0, 0.0)
+    r: float = 0.1
+    rate: float = 1000.0
+    input: str = "voltage"
+
+
+@dataclass(frozen=True)
+class Estimator:
+    """Kalman filter noise figures.
+
+    force_noise [N]: standard deviation of the unmodelled force on the cart per sample (process noise);
+    meas_noise_scale [-]: measurement noise as a multiple of the quantisation noise (resolution/sqrt(12)).
+    """
+
+    force_noise: float = 0.5
+    meas_noise_scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class RigParams:
+    """The whole parameter set of one rig."""
+
+    name: str
+    cartpole: CartPole
+    drive: Drive = field(default_factory=Drive)
+    driver: Driver = field(default_factory=Driver)
+    encoders: Encoders = field(default_factory=Encoders)
+    track: Track = field(default_factory=Track)
+    limits: Limits = field(default_factory=Limits)
+    control: Control = field(default_factory=Control)
+    estimator: Estimator = field(default_factory=Estimator)
+
+
+SECTIONS: dict[str, type] = {
+    "cartpole": CartPole,
+    "drive": Drive,
+    "driver": Driver,
+    "encoders": Encoders,
+    "track": Track,
+    "limits": Limits,
+    "control": Control,
+    "estimator": Estimator,
+}
+INPUT_KINDS = ("force", "acceleration", "voltage")
+
+
+def _seed_001() -> RigParams:
+    """Seed 001: M=1.42, m=0.12, b=0.1, l=0.188, J=0.0014, g=9.8, on the default drive."""
+    return RigParams(name="seed-001", cartpole=CartPole(M=1.42, m=0.12, l=0.188, J=0.0014, b=0.1, g=9.8))
+
+
+def _seed_000() -> RigParams:
+    """Seed 000: M=2, m=1, rod length 2l=1 m (uniform rod), g=10, no friction, on the default drive."""
+    m, l = 1.0, 0.5  # noqa: E741
+    cp = CartPole(M=2.0, m=m, l=l, J=CartPole.uniform_rod_inertia(m, l), b=0.0, g=10.0)
+    # A 3 kg pendulum system needs more force than 10 V gives through this drive.
+    return RigParams(name="seed-000", cartpole=cp, driver=Driver(v_limit=24.0))
+
+
+def _default() -> RigParams:
+    """A realistic lab rig: teaching-rig cart and pendulum on an IP02-style motor, gearbox and pinion.
+
+    Cart friction is the IP02's equivalent viscous damping (4.3 N s/m, belt and bearings).
+    The 10 V driver limit keeps the stall current (10 V / 2.6 ohm = 3.8 A) under a 4 A amplifier.
+    """
+    return RigParams(name="default", cartpole=CartPole(M=1.096, m=0.109, l=0.25, J=0.0034, b=4.3, g=9.81))
+
+
+PRESETS = {"default": _default, "seed-001": _seed_001, "seed-000": _seed_000}
+
+
+def preset(name: str) -> RigParams:
+    """The built-in preset ``name`` (one of :data:`PRESETS`)."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ParamsError(f"unknown preset {name!r}; presets are {', '.join(PRESETS)}") from None
+
+
+def _coerce(section: str, key: str, typ: Any, value: Any) -> Any:
+    where = f"{section}.{key}"
+    if typ in ("float", float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ParamsError(f"{where}: expected a number, got {value!r}")
+        v = float(value)
+        if not math.isfinite(v):
+            raise ParamsError(f"{where}: must be finite, got {value!r}")
+        return v
+    if typ in ("int", int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ParamsError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if typ in ("str", str):
+        if not isinstance(value, str):
+            raise ParamsError(f"{where}: expected a string, got {value!r}")
+        return value
+    if str(typ).startswith("tuple"):
+        if not isinstance(value, (list, tuple)) or len(value) != 4:
+            raise ParamsError(f"{where}: expected a list of 4 numbers, got {value!r}")
+        return tuple(_coerce(section, f"{key}[{i}]", float, v) for i, v in enumerate(value))
+    raise ParamsError(f"{where}: unsupported type {typ}")  # pragma: no cover
+
+
+def _update_section(obj: Any, section: str, values: Mapping[str, Any]) -> Any:
+    if not isinstance(values, Mapping):
+        raise ParamsError(f"[{section}] must be a table, got {values!r}")
+    known = {f.name: f for f in fields(obj)}
+    changes = {}
+    for key, value in values.items():
+        if key not in known:
+            raise ParamsError(f"unknown key {section}.{key}; known keys: {', '.join(known)}")
+        changes[key] = _coerce(section, key, known[key].type, value)
+    return replace(obj, **changes)
+
+
+def validate(p: RigParams) -> RigParams:
+    """Check physical sense; raise :class:`ParamsError` naming the first bad key."""
+    positive = {
+        "cartpole.M": p.cartpole.M, "cartpole.m": p.cartpole.m, "cartpole.l": p.cartpole.l,
+        "cartpole.J": p.cartpole.J, "cartpole.g": p.cartpole.g, "drive.R": p.drive.R,
+        "drive.Kt": p.drive.Kt, "drive.Ke": p.drive.Ke, "drive.gear_ratio": p.drive.gear_ratio,
+        "drive.pulley_radius": p.drive.pulley_radius, "driver.v_limit": p.driver.v_limit,
+        "driver.watchdog": p.driver.watchdog, "encoders.cart_m_per_count": p.encoders.cart_m_per_count,
+        "encoders.pend_rad_per_count": p.encoders.pend_rad_per_count, "encoders.rate": p.encoders.rate,
+        "track.length": p.track.length, "limits.theta_max": p.limits.theta_max,
+        "limits.x_max": p.limits.x_max, "limits.catch_angle": p.limits.catch_angle,
+        "limits.stale_time": p.limits.stale_time, "control.r": p.control.r, "control.rate": p.control.rate,
+        "estimator.force_noise": p.estimator.force_noise,
+        "estimator.meas_noise_scale": p.estimator.meas_noise_scale,
+    }
+    for key, value in positive.items():
+        if not value > 0:
+            raise ParamsError(f"{key} must be > 0, got {value!r}")
+    non_negative = {"cartpole.b": p.cartpole.b, "drive.L": p.drive.L, "drive.rotor_inertia": p.drive.rotor_inertia}
+    for key, value in non_negative.items():
+        if value < 0:
+            raise ParamsError(f"{key} must be >= 0, got {value!r}")
+    for key, sign in (("encoders.cart_sign", p.encoders.cart_sign), ("encoders.pend_sign", p.encoders.pend_sign)):
+        if sign not in (1, -1):
+            raise ParamsError(f"{key} must be 1 or -1, got {sign!r}")
+    if any(q < 0 for q in p.control.q):
+        raise ParamsError(f"control.q must be >= 0 element-wise, got {p.control.q!r}")
+    if p.control.input not in INPUT_KINDS:
+        raise ParamsError(f"control.input must be one of {', '.join(INPUT_KINDS)}, got {p.control.input!r}")
+    if p.limits.x_max >= p.track.length / 2:
+        raise ParamsError(f"limits.x_max ({p.limits.x_max} m) must be inside the end stops (+-{p.track.length / 2} m)")
+    if p.limits.catch_angle > p.limits.theta_max:
+        raise ParamsError("limits.catch_angle must not exceed limits.theta_max")
+    if p.driver.counter_max_gap < 1 or p.driver.counter_max_gap > 14:
+        raise ParamsError("driver.counter_max_gap must be in 1..14 (4-bit rolling counter)")
+    return p
+
+
+def from_mapping(data: Mapping[str, Any], *, source: str = "<mapping>") -> RigParams:
+    """Build parameters from a parsed TOML mapping.
+
+    Top-level keys: ``name``, ``base`` (a preset to start from; default ``default``) and one table per
+    section of :data:`SECTIONS`. Unknown keys are errors.
+    """
+    data = dict(data)
+    base_name = data.pop("base", "default")
+    if not isinstance(base_name, str):
+        raise ParamsError(f"{source}: base must be a preset name, got {base_name!r}")
+    p = preset(base_name)
+    name = data.pop("name", Path(source).stem if source != "<mapping>" else p.name)
+    if not isinstance(name, str):
+        raise ParamsError(f"{source}: name must be a string")
+    changes: dict[str, Any] = {"name": name}
+    for section, values in data.items():
+        if section not in SECTIONS:
+            raise ParamsError(f"{source}: unknown section [{section}]; sections: {', '.join(SECTIONS)}")
+        changes[section] = _update_section(getattr(p, section), section, values)
+    try:
+        return validate(replace(p, **changes))
+    except ParamsError as err:
+        raise ParamsError(f"{source}: {err}") from None
+
+
+def load(spec: str | Path) -> RigParams:
+    """A preset by name, or a TOML file by path; clear :class:`ParamsError` on any problem."""
+    spec_s = str(spec)
+    if spec_s in PRESETS:
+        return validate(preset(spec_s))
+    path = Path(spec_s)
+    if not path.exists():
+        raise ParamsError(f"{spec_s!r} is neither a preset ({', '.join(PRESETS)}) nor an existing file")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ParamsError(f"{path}: not valid TOML: {err}") from None
+    except OSError as err:
+        raise ParamsError(f"{path}: cannot read: {err}") from None
+    return from_mapping(data, source=str(path))
+
+
+def override(p: RigParams, assignments: list[str]) -> RigParams:
+    """Apply ``section.key=value`` overrides (TOML values, e.g. ``cartpole.b=0``, ``control.q=[1,0,1,0]``)."""
+    for item in assignments:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ParamsError(f"override {item!r}: expected section.key=value")
+        lhs, rhs = item.split("=", 1)
+        section, key = lhs.strip().split(".", 1)
+        try:
+            value = tomllib.loads(f"v = {rhs.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = rhs.strip()  # a bare string such as control.input=force
+        if section not in SECTIONS:
+            raise ParamsError(f"override {item!r}: unknown section {section!r}")
+        p = replace(p, **{section: _update_section(getattr(p, section), section, {key: value})})
+    return validate(p)
+
+
+def to_dict(p: RigParams) -> dict[str, Any]:
+    """Plain-data form (JSON/TOML friendly)."""
+    return dataclasses.asdict(p)

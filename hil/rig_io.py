@@ -1,0 +1,131 @@
+"""The controller's hardware interface: ``read(t)`` frames into a plain :class:`Reading`, ``write(t, ...)``
+a command into a frame. The controller never sees a byte; this module never sees a gain.
+
+Every received frame is counted under one key of ``rx``: ``EncoderSample``, ``DriverStatus``,
+``Heartbeat*``, ``foreign_command`` (a MotorCommand on our ID that we did not send), ``stale_sample``
+(a repeated or backwards sample counter), or the codec's drop reasons (``unknown_id``, ``bad_length``,
+``bad_crc``, ``bad_value``, ``error_frame``, ``remote``, ``extended``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+from hil.bus import FrameIO
+from hil.params import Encoders
+from hil.protocol import (
+    Codec,
+    DriverStatus,
+    EncoderSample,
+    Heartbeat,
+    MotorCommand,
+    RollingCounter,
+    next_counter,
+)
+
+
+def wrap_angle(theta: float) -> float:
+    """theta [rad] wrapped into (-pi, pi]."""
+    return theta - 2.0 * math.pi * math.floor((theta + math.pi) / (2.0 * math.pi))
+
+
+def calibrate(enc: Encoders, sample: EncoderSample) -> tuple[float, float]:
+    """(theta [rad] wrapped to (-pi, pi], x [m]) from raw counts, by the rig's calibration."""
+    x = enc.cart_sign * sample.cart_count * enc.cart_m_per_count + enc.cart_offset_m
+    theta = enc.pend_sign * sample.pend_count * enc.pend_rad_per_count + enc.pend_offset_rad
+    return wrap_angle(theta), x
+
+
+@dataclass(slots=True)
+class Reading:
+    """What one ``read`` found. Times [s] are on the loop's clock; angles [rad]; lengths [m]."""
+
+    sample: EncoderSample | None = None
+    theta: float = 0.0
+    x: float = 0.0
+    sample_time: float | None = None
+    last_sample_time: float | None = None
+    samples_new: int = 0
+    samples_lost: int = 0
+    status: DriverStatus | None = None
+    status_time: float | None = None
+    foreign_commands: int = 0
+    bus_errors: int = 0
+    heartbeats: dict[str, float] = field(default_factory=dict)
+
+
+class RigInterface:
+    """The bus side of the controller: decode, check counters, calibrate; encode and send commands."""
+
+    def __init__(self, io: FrameIO, codec: Codec, enc: Encoders, *, max_sample_gap: int = 127) -> None:
+        self.io, self.codec, self.enc = io, codec, enc
+        self.sample_counter = RollingCounter(bits=8, max_gap=max_sample_gap)
+        self.command_counter = 0
+        self.rx: Counter[str] = Counter()
+        self.tx: Counter[str] = Counter()
+        self.last_sample: EncoderSample | None = None
+        self.last_sample_time: float | None = None
+        self.status: DriverStatus | None = None
+        self.status_time: float | None = None
+        self.heartbeats: dict[str, float] = {}
+        self._io_faults = 0
+
+    def read(self, now: float) -> Reading:
+        """Drain the bus at ``now``; the newest accepted encoder sample and the latest status."""
+        r = Reading()
+        while (frame := self.io.recv(0.0)) is not None:
+            rec, reason = self.codec.classify(frame)
+            if rec is None:
+                self.rx[reason] += 1
+                if reason == "error_frame":
+                    r.bus_errors += 1
+                continue
+            if isinstance(rec, EncoderSample):
+                if self.sample_counter.check(rec.counter) != "ok":
+                    self.rx["stale_sample"] += 1
+                    continue
+                self.rx["EncoderSample"] += 1
+                r.sample = rec
+                r.sample_time = frame.timestamp
+                r.samples_new += 1
+            elif isinstance(rec, DriverStatus):
+                self.rx["DriverStatus"] += 1
+                self.status, self.status_time = rec, frame.timestamp
+            elif isinstance(rec, Heartbeat):
+                self.rx[f"Heartbeat_{rec.node}"] += 1
+                self.heartbeats[rec.node] = frame.timestamp
+            elif isinstance(rec, MotorCommand):
+                self.rx["foreign_command"] += 1
+                r.foreign_commands += 1
+        faults = self.io.stats["rx_fault"]
+        r.bus_errors += faults - self._io_faults
+        self._io_faults = faults
+        if r.sample is not None:
+            r.theta, r.x = calibrate(self.enc, r.sample)
+            self.last_sample, self.last_sample_time = r.sample, r.sample_time
+        r.samples_lost = self.sample_counter.lost
+        r.last_sample_time = self.last_sample_time
+        r.status, r.status_time = self.status, self.status_time
+        r.heartbeats = self.heartbeats
+        return r
+
+    def write(self, now: float, voltage: float, enable: bool, sample_ref: int = 0) -> bool:
+        """Send one MotorCommand; a value the codec refuses becomes 0 V / disable. False if not sent."""
+        cmd = MotorCommand(voltage=round(voltage, 3), enable=enable, counter=self.command_counter,
+                           sample_ref=sample_ref)
+        try:
+            arb, data = self.codec.encode(cmd)
+        except ValueError:
+            self.tx["refused_value"] += 1
+            arb, data = self.codec.encode(MotorCommand(0.0, False, self.command_counter, sample_ref))
+        self.command_counter = next_counter(self.command_counter, 4)
+        ok = self.io.send(arb, data)
+        self.tx["MotorCommand" if ok else "MotorCommand_failed"] += 1
+        return ok
+
+    def send_heartbeat(self, rec: Heartbeat) -> None:
+        """Send the controller's heartbeat."""
+        arb, data = self.codec.encode(rec)
+        self.tx["HeartbeatHil" if self.io.send(arb, data) else "HeartbeatHil_failed"] += 1

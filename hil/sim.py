@@ -1,0 +1,211 @@
+"""Rig and controller together in one process on python-can's ``virtual`` bus.
+
+Both sides go through the same codec, nodes and hardware interface as on a real bus. Two ways to run:
+
+- lock-step (``lockstep=True``): a :class:`SimClock`; each control period the rig first runs every
+  event due up to the deadline (encoder samples, status, heartbeats), then the controller cycles, then
+  the rig takes the command. Deterministic and as fast as the CPU allows.
+- real time: the rig runs its own loop in a thread (:func:`firmware_sim.rig.run_realtime`) and the
+  controller runs :func:`hil.loop.run_fixed_rate` on a :class:`RealClock` in the calling thread.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import numpy as np
+
+from firmware_sim.rig import Rig, run_realtime
+from hil.bus import FrameIO, open_bus
+from hil.control_node import ControlNode
+from hil.controller import Controller, Mode, Supervision
+from hil.design import Design
+from hil.loop import LoopTiming, RealClock, SimClock, run_fixed_rate
+from hil.params import RigParams
+from hil.protocol import default_codec
+from hil.rig_io import RigInterface, wrap_angle
+from hil.telemetry import percentiles_us, settle_time
+
+SETTLE_BAND = math.radians(0.5)
+
+
+@dataclass
+class SimConfig:
+    """One simulation run: duration [s], initial angle [rad] and position [m], loop rate [Hz], ..."""
+
+    duration: float = 5.0
+    theta0: float = 0.2
+    x0: float = 0.0
+    rate: float = 1000.0
+    lockstep: bool = True
+    seed: int = 0
+    disturbance: float = 0.0
+    trace: str | None = None
+    spin: float = 0.0
+
+
+@dataclass
+class SimResult:
+    """What a run produced: the controller node (telemetry inside), the rig, loop timing, summary."""
+
+    node: ControlNode
+    rig: Rig
+    timing: LoopTiming
+    summary: dict[str, Any]
+
+
+def _trace_writer(path: str | None, channel: str) -> tuple[Any, Any]:
+    if path is None:
+        return None, None
+    tap = open_bus("virtual", channel, ignore_config=True)
+    return tap, can.Logger(path)
+
+
+def run_sim(p: RigParams, design: Design, cfg: SimConfig, *, should_stop: Callable[[], bool] | None = None) -> SimResult:
+    """Run rig + controller for ``cfg.duration`` seconds; returns telemetry, counters and a summary."""
+    codec = default_codec()
+    channel = f"hil-sim-{uuid.uuid4().hex[:12]}"
+    clock = SimClock() if cfg.lockstep else RealClock(spin=cfg.spin)
+    ctl_bus = open_bus("virtual", channel, ignore_config=True)
+    rig_bus = open_bus("virtual", channel, ignore_config=True)
+    tap, logger = _trace_writer(cfg.trace, channel)
+    ctl_io = FrameIO(ctl_bus, time_source=clock.now)
+    rig_io = FrameIO(rig_bus, time_source=clock.now)
+    t0 = clock.now()
+    rig = Rig(p, rig_io, codec=codec, theta0=cfg.theta0, x0=cfg.x0, disturbance_std=cfg.disturbance,
+              seed=cfg.seed, t0=t0)
+    node = ControlNode(RigInterface(ctl_io, codec, p.encoders), Controller(design, Supervision.from_params(p)))
+    period = 1.0 / cfg.rate
+    truth = node.telemetry.truth
+    stop_requested = should_stop or (lambda: False)
+    wall0 = time.perf_counter()
+    rig_thread = None
+    try:
+        if cfg.lockstep:
+
+            def cycle(k: int, t: float) -> bool:
+                while rig.next_due() <= t + 1e-12:
+                    due = rig.next_due()
+                    rig.poll(due)
+                    rig.tick(due)
+                rig.poll(t)
+                rig.advance_to(t)
+                node.cycle(t, period)
+                rig.poll(t)
+                s = rig.plant.s
+                truth.append((s.theta, s.theta_dot, s.x, s.x_dot))
+                if tap is not None:
+                    while (m := tap.recv(0)) is not None:
+                        m.timestamp = t
+                        logger.on_message_received(m)
+                return True
+
+            timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=t0, should_stop=stop_requested)
+        else:
+            done = threading.Event()
+            rig_thread = threading.Thread(target=run_realtime, args=(rig, clock),
+                                          kwargs={"should_stop": done.is_set}, daemon=True, name="rig")
+            notifier = can.Notifier(tap, [logger]) if tap is not None else None
+            rig_thread.start()
+
+            def cycle(k: int, t: float) -> bool:
+                node.cycle(clock.now(), period)
+                s = rig.plant.s
+                truth.append((s.theta, s.theta_dot, s.x, s.x_dot))
+                return True
+
+            try:
+                timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=clock.now() + 0.01,
+                                        should_stop=stop_requested)
+            finally:
+                node.safe_stop(clock.now(), "end of run")
+                time.sleep(0.02)
+                done.set()
+                rig_thread.join(timeout=2.0)
+                if notifier is not None:
+                    notifier.stop()
+        if cfg.lockstep:
+            node.safe_stop(clock.now(), "end of run")
+            rig.poll(clock.now())
+    finally:
+        if logger is not None:
+            if tap is not None and cfg.lockstep:
+                while (m := tap.recv(0)) is not None:
+                    m.timestamp = clock.now()
+                    logger.on_message_received(m)
+            logger.stop()
+        for b in (ctl_bus, rig_bus, tap):
+            if b is not None:
+                b.shutdown()
+    wall = time.perf_counter() - wall0
+    summary = summarize(node, rig, timing, sim_seconds=timing.cycles * period, wall_seconds=wall, rate=cfg.rate)
+    return SimResult(node=node, rig=rig, timing=timing, summary=summary)
+
+
+def frame_counts(node: ControlNode, rig: Rig) -> dict[str, Any]:
+    """Frames sent, received and dropped per kind, on both sides."""
+    rig_stats = rig.stats()
+    rx = dict(node.rig.rx)
+    dropped_ctl = {k: v for k, v in rx.items() if k in (
+        "unknown_id", "bad_length", "bad_crc", "bad_value", "error_frame", "remote", "extended", "stale_sample",
+        "foreign_command")}
+    dropped_rig = {k: v for k, v in rig_stats["received"].items() if k not in ("ok", "ignored")}
+    return {
+        "controller": {"sent": dict(node.rig.tx), "received": rx, "dropped": dropped_ctl,
+                       "samples_lost_by_counter": node.rig.sample_counter.lost},
+        "rig": {"sent": rig_stats["sent"], "received": rig_stats["received"], "dropped": dropped_rig,
+                "driver": rig_stats["driver"]},
+    }
+
+
+def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: float, wall_seconds: float,
+              rate: float) -> dict[str, Any]:
+    """The run's summary (what ``hil sim --json`` prints)."""
+    tel = node.telemetry.array()
+    t = tel["t"] - (tel["t"][0] if tel["t"].size else 0.0)
+    has_truth = "theta_true" in tel
+    theta = np.array([wrap_angle(v) for v in tel["theta_true"]]) if has_truth else tel["theta_est"]
+    x = tel["x_true"] if has_truth else tel["x_est"]
+    ctl = node.ctl
+    balanced_mode = ctl.mode in (Mode.BALANCING, Mode.STOPPED) and ctl.reason in ("", "end of run")
+    final_theta = float(theta[-1]) if theta.size else math.nan
+    balanced = bool(balanced_mode and ctl.balance_start is not None and abs(final_theta) < SETTLE_BAND
+                    and rig.plant.s.impacts == 0)
+    compute = tel["t_read"] + tel["t_estimate"] + tel["t_control"] + tel["t_write"]
+    bal = tel["mode"] == int(Mode.BALANCING)
+    est_err: dict[str, float] = {}
+    if has_truth and bal.any():
+        for name in ("theta", "theta_dot", "x", "x_dot"):
+            err = tel[f"{name}_est"][bal] - tel[f"{name}_true"][bal]
+            est_err[name] = float(np.sqrt(np.mean(err**2)))
+    settle = settle_time(t, theta, SETTLE_BAND)
+    return {
+        "balanced": balanced,
+        "final_mode": ctl.mode.name.lower(),
+        "reason": ctl.reason,
+        "settle_time_s": settle,
+        "max_abs_theta_rad": float(np.max(np.abs(theta))) if theta.size else math.nan,
+        "max_abs_x_m": float(np.max(np.abs(x))) if x.size else math.nan,
+        "final_theta_rad": final_theta,
+        "final_x_m": float(x[-1]) if x.size else math.nan,
+        "max_abs_voltage_v": float(np.max(np.abs(tel["voltage"]))) if tel["voltage"].size else 0.0,
+        "voltage_limit_v": node.ctl.sup.v_limit,
+        "end_stop_impacts": rig.plant.s.impacts,
+        "cycles": timing.cycles,
+        "rate_hz": rate,
+        "deadline_misses": timing.misses,
+        "skipped_cycles": timing.skipped,
+        "frames": frame_counts(node, rig),
+        "compute_us": percentiles_us(compute),
+        "estimate_rms_error": est_err,
+        "sim_seconds": sim_seconds,
+        "wall_seconds": wall_seconds,
+        "realtime_factor": sim_seconds / wall_seconds if wall_seconds > 0 else math.inf,
+    }
