@@ -11,9 +11,11 @@ from __future__ import annotations
 
 from collections import Counter
 
+import can
+
 from firmware_sim.driver import MotorDriver
 from firmware_sim.encoder import to_counts
-from hil.bus import Frame, FrameIO
+from hil.bus import FrameIO
 from hil.params import Encoders
 from hil.protocol import Codec, DriverStatus, EncoderSample, Heartbeat, MotorCommand, NodeState, next_counter
 
@@ -88,7 +90,7 @@ class DriverNode:
         self.sent: Counter[str] = Counter()
         self.last_command_time: float | None = None
 
-    def on_frame(self, frame: Frame, now: float) -> str:
+    def on_frame(self, frame: can.Message, now: float) -> str:
         """Handle one received frame at ``now``; returns the key it was counted under."""
         rec, reason = self.codec.classify(frame)
         if rec is None:

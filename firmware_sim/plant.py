@@ -11,13 +11,15 @@ its rotor adds Jm Kg^2 / r^2 to the cart's inertia; the armature obeys L di/dt =
 (with L = 0 the current follows the voltage at once). End stops at +-track/2 stop the cart dead:
 an inelastic impact whose impulse also kicks the pendulum.
 
-Pure functions over frozen parameters; the integrator (RK4, fixed step) is separate from the equations.
+The equations are pure functions over frozen parameters; :class:`Plant` integrates them with a fixed-step
+classical Runge-Kutta (RK4), ``max_step`` at most per substep.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from hil.params import CartPole, Drive, RigParams
 
@@ -25,29 +27,42 @@ from hil.params import CartPole, Drive, RigParams
 State = tuple[float, float, float, float]
 
 
-def accelerations(cp: CartPole, state: State, force: float, extra_cart_mass: float = 0.0) -> tuple[float, float]:
+class Coefficients(NamedTuple):
+    """The constants of the equations of motion, computed once from the parameters.
+
+    a11 = M + M_extra + m [kg]; ml = m l [kg m]; jp = J + m l^2 [kg m^2]; mgl = m g l [N m]; b [N s/m].
+    """
+
+    a11: float
+    ml: float
+    jp: float
+    mgl: float
+    b: float
+
+
+def coefficients(cp: CartPole, extra_cart_mass: float = 0.0) -> Coefficients:
+    """Coefficients of the cart-pole; ``extra_cart_mass`` [kg] moves with the cart only (reflected rotor)."""
+    ml = cp.m * cp.l
+    return Coefficients(a11=cp.M + extra_cart_mass + cp.m, ml=ml, jp=cp.J + ml * cp.l, mgl=ml * cp.g, b=cp.b)
+
+
+def accelerations(c: Coefficients, theta: float, theta_dot: float, x_dot: float, force: float) -> tuple[float, float]:
     """(theta_dd [rad/s^2], x_dd [m/s^2]) of the nonlinear cart-pole under cart force ``force`` [N].
 
-    ``extra_cart_mass`` [kg] is inertia that moves with the cart only (the motor's reflected rotor).
+    Solves [[M+m, ml cos], [ml cos, J+ml^2]] [x_dd, theta_dd] = [F - b x_dot + ml theta_dot^2 sin, m g l sin].
     """
-    theta, theta_dot, _x, x_dot = state
-    s, c = math.sin(theta), math.cos(theta)
-    ml = cp.m * cp.l
-    # [[M+m, ml c], [ml c, J+ml^2]] [x_dd, theta_dd] = [F - b x_dot + ml theta_dot^2 s, m g l s]
-    a11 = cp.M + extra_cart_mass + cp.m
-    a12 = ml * c
-    a22 = cp.J + ml * cp.l
-    r1 = force - cp.b * x_dot + ml * theta_dot * theta_dot * s
-    r2 = ml * cp.g * s
-    det = a11 * a22 - a12 * a12
-    x_dd = (a22 * r1 - a12 * r2) / det
-    theta_dd = (a11 * r2 - a12 * r1) / det
-    return theta_dd, x_dd
+    a11, ml, jp, mgl, b = c
+    s, co = math.sin(theta), math.cos(theta)
+    a12 = ml * co
+    r1 = force - b * x_dot + ml * theta_dot * theta_dot * s
+    r2 = mgl * s
+    det = a11 * jp - a12 * a12
+    return (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
 
 
-def pinned_theta_acceleration(cp: CartPole, state: State) -> float:
+def pinned_theta_acceleration(c: Coefficients, theta: float) -> float:
     """theta_dd [rad/s^2] while the cart is held at an end stop (x_dd = 0)."""
-    return cp.m * cp.g * cp.l * math.sin(state[0]) / (cp.J + cp.m * cp.l**2)
+    return c.mgl * math.sin(theta) / c.jp
 
 
 def motor_force(drive: Drive, current: float) -> float:
@@ -63,15 +78,6 @@ def back_emf(drive: Drive, x_dot: float) -> float:
 def quasi_static_current(drive: Drive, voltage: float, x_dot: float) -> float:
     """Armature current [A] with the inductance neglected: (V - back-EMF) / R."""
     return (voltage - back_emf(drive, x_dot)) / drive.R
-
-
-def rk4(f, y: tuple[float, ...], h: float) -> tuple[float, ...]:
-    """One classical Runge-Kutta step of y' = f(y) with step h."""
-    k1 = f(y)
-    k2 = f(tuple(a + 0.5 * h * b for a, b in zip(y, k1)))
-    k3 = f(tuple(a + 0.5 * h * b for a, b in zip(y, k2)))
-    k4 = f(tuple(a + h * b for a, b in zip(y, k3)))
-    return tuple(a + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
 
 
 @dataclass
@@ -103,38 +109,47 @@ class Plant:
         if abs(x0) >= self.x_stop:
             raise ValueError(f"x0 = {x0} m is beyond the end stops (+-{self.x_stop} m)")
         self.max_step = max_step
-        self.extra_mass = self.drive.reflected_mass
+        self.coef = coefficients(self.cp, self.drive.reflected_mass)
         self.s = PlantState(theta=theta0, theta_dot=0.0, x=x0, x_dot=0.0)
 
     # -- the dynamics -------------------------------------------------------------------------------
-    def _mech_derivative(self, y: State, current: float, disturbance: float) -> State:
-        force = motor_force(self.drive, current) + disturbance
-        if self.s.at_stop:
-            theta_dd, x_dd = accelerations(self.cp, y, force, self.extra_mass)
-            if x_dd * self.s.at_stop > 0:  # still pushing into the stop: the cart stays put
-                return (y[1], pinned_theta_acceleration(self.cp, y), 0.0, 0.0)
-            return (y[1], theta_dd, y[3], x_dd)
-        theta_dd, x_dd = accelerations(self.cp, y, force, self.extra_mass)
-        return (y[1], theta_dd, y[3], x_dd)
+    def _acc(self, theta: float, theta_dot: float, x_dot: float, force: float) -> tuple[float, float]:
+        """(theta_dd, x_dd), honouring an end stop the cart is pressed against."""
+        theta_dd, x_dd = accelerations(self.coef, theta, theta_dot, x_dot, force)
+        if self.s.at_stop and x_dd * self.s.at_stop > 0:  # still pushing into the stop: the cart stays put
+            return pinned_theta_acceleration(self.coef, theta), 0.0
+        return theta_dd, x_dd
 
     def _substep(self, h: float, voltage: float, disturbance: float) -> None:
+        """One RK4 step of length h [s]; the force is f0 - kd * x_dot over the step."""
         s = self.s
-        if self.drive.L > 0:
+        d = self.drive
+        if d.L > 0:
             # exact exponential response of the armature over h, back-EMF frozen at the start
-            i_ss = quasi_static_current(self.drive, voltage, s.x_dot)
-            tau = self.drive.L / self.drive.R
+            i_ss = quasi_static_current(d, voltage, s.x_dot)
+            tau = d.L / d.R
             decay = math.exp(-h / tau)
             i_mean = i_ss + (s.current - i_ss) * tau / h * (1.0 - decay)
             s.current = i_ss + (s.current - i_ss) * decay
-            y = rk4(lambda y: self._mech_derivative(y, i_mean, disturbance), s.mech, h)
+            f0, kd = motor_force(d, i_mean) + disturbance, 0.0
         else:
-
-            def f(y: State) -> State:
-                return self._mech_derivative(y, quasi_static_current(self.drive, voltage, y[3]), disturbance)
-
-            y = rk4(f, s.mech, h)
-            s.current = quasi_static_current(self.drive, voltage, y[3])
-        s.theta, s.theta_dot, s.x, s.x_dot = y
+            f0 = motor_force(d, voltage / d.R) + disturbance
+            kd = motor_force(d, back_emf(d, 1.0) / d.R)  # N per (m/s)
+        th, w, x, v = s.theta, s.theta_dot, s.x, s.x_dot
+        a1, b1 = self._acc(th, w, v, f0 - kd * v)
+        th2, w2, v2 = th + 0.5 * h * w, w + 0.5 * h * a1, v + 0.5 * h * b1
+        a2, b2 = self._acc(th2, w2, v2, f0 - kd * v2)
+        th3, w3, v3 = th + 0.5 * h * w2, w + 0.5 * h * a2, v + 0.5 * h * b2
+        a3, b3 = self._acc(th3, w3, v3, f0 - kd * v3)
+        th4, w4, v4 = th + h * w3, w + h * a3, v + h * b3
+        a4, b4 = self._acc(th4, w4, v4, f0 - kd * v4)
+        k = h / 6.0
+        s.theta = th + k * (w + 2.0 * w2 + 2.0 * w3 + w4)
+        s.theta_dot = w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        s.x = x + k * (v + 2.0 * v2 + 2.0 * v3 + v4)
+        s.x_dot = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+        if d.L == 0:
+            s.current = quasi_static_current(d, voltage, s.x_dot)
         s.t += h
         self._end_stops()
 
@@ -143,8 +158,7 @@ class Plant:
         for side in (-1, 1):
             if s.x * side >= self.x_stop:
                 if s.x_dot * side > 0:  # an impact: the cart stops dead, the pendulum keeps its momentum
-                    jp = self.cp.J + self.cp.m * self.cp.l**2
-                    s.theta_dot += self.cp.m * self.cp.l * math.cos(s.theta) * s.x_dot / jp
+                    s.theta_dot += self.coef.ml * math.cos(s.theta) * s.x_dot / self.coef.jp
                     s.impacts += 1
                 s.x, s.x_dot, s.at_stop = side * self.x_stop, 0.0, side
                 return

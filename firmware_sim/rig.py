@@ -12,10 +12,12 @@ import random
 from collections.abc import Callable
 from typing import Any
 
+import can
+
 from firmware_sim.driver import MotorDriver
 from firmware_sim.nodes import DriverNode, EncoderNode
 from firmware_sim.plant import Plant
-from hil.bus import Frame, FrameIO
+from hil.bus import FrameIO
 from hil.params import RigParams
 from hil.protocol import Codec, default_codec
 
@@ -75,7 +77,7 @@ class Rig:
             if self.on_sample is not None:
                 self.on_sample(now)
 
-    def handle(self, frame: Frame, now: float) -> str:
+    def handle(self, frame: can.Message, now: float) -> str:
         """A received frame at ``now``: integrate up to it, then let the driver node take it."""
         self.advance_to(now)
         return self.driver_node.on_frame(frame, now)

@@ -3,8 +3,9 @@
 ``add_bus_arguments`` / ``bus_from_args`` give every command the same options (``-i/--interface``,
 ``-c/--channel``, ``-b/--bitrate``, ``--fd``, ``--data-bitrate``, ``--bus-kwargs k=v``,
 ``--ignore-config``). :class:`FrameIO` is the only thing the nodes and the controller see of a bus:
-``send(id, data) -> bool`` and ``recv(timeout) -> Frame | None``. It never raises in the real-time
-path: errors are counted and reported as status values.
+``send(id, data) -> bool`` and ``recv(timeout) -> can.Message | None`` (its ``timestamp`` re-stamped on
+the caller's clock). It never raises in the real-time path: errors are counted and reported as status
+values.
 """
 
 from __future__ import annotations
@@ -12,24 +13,11 @@ from __future__ import annotations
 import argparse
 import ast
 from collections import Counter
-from dataclasses import dataclass
 from typing import Any
 
 import can
 
 from hil.errors import BusError
-
-
-@dataclass(frozen=True, slots=True)
-class Frame:
-    """One received frame: arbitration ID, payload, receive timestamp [s], and whether it is an error frame."""
-
-    arbitration_id: int
-    data: bytes
-    timestamp: float
-    is_error_frame: bool = False
-    is_remote_frame: bool = False
-    is_extended_id: bool = False
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser, *, default_interface: str | None = None,
@@ -117,11 +105,32 @@ def id_filters(ids: list[int]) -> list[dict[str, int]]:
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(set(ids))]
 
 
+class _WireMessage(can.Message):
+    """A ``can.Message`` whose deep copy is a plain constructor call.
+
+    python-can's ``virtual`` bus deep-copies every frame per receiver; the generic ``deepcopy`` of a
+    Message costs most of a send. The copy made here is just as independent (a new Message, a new
+    bytearray) and four times cheaper. Real backends never copy, so nothing changes for them.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict) -> can.Message:
+        return can.Message(
+            timestamp=self.timestamp, arbitration_id=self.arbitration_id, is_extended_id=self.is_extended_id,
+            is_remote_frame=self.is_remote_frame, is_error_frame=self.is_error_frame, channel=self.channel,
+            dlc=self.dlc, data=self.data, is_fd=self.is_fd, is_rx=self.is_rx, bitrate_switch=self.bitrate_switch,
+            error_state_indicator=self.error_state_indicator,
+        )
+
+
 class FrameIO:
     """Frames in and out of one python-can bus, with counters; never raises from send/recv.
 
     ``stats`` counts ``tx``, ``tx_error``, ``rx``, ``rx_error_frames`` and ``rx_fault`` (the backend
-    failed during receive); ``last_error`` keeps the last backend error text.
+    failed during receive); ``last_error`` keeps the last backend error text. With ``time_source``
+    (the loop's clock) every received frame is re-stamped with that clock's time at receipt, so the
+    controller and the rig compare times on one clock.
     """
 
     def __init__(self, bus: can.BusABC, *, time_source: Any = None) -> None:
@@ -132,7 +141,7 @@ class FrameIO:
 
     def send(self, arbitration_id: int, data: bytes) -> bool:
         """Send one classic 11-bit data frame; False (and counted) when the backend refuses it."""
-        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        msg = _WireMessage(arbitration_id=arbitration_id, data=data, is_extended_id=False)
         try:
             self.bus.send(msg, timeout=0.001)
         except (can.CanError, OSError, ValueError) as err:
@@ -142,7 +151,7 @@ class FrameIO:
         self.stats["tx"] += 1
         return True
 
-    def recv(self, timeout: float = 0.0) -> Frame | None:
+    def recv(self, timeout: float = 0.0) -> can.Message | None:
         """The next received frame, or None after ``timeout`` [s] (0: poll)."""
         try:
             msg = self.bus.recv(timeout=timeout)
@@ -155,9 +164,9 @@ class FrameIO:
         self.stats["rx"] += 1
         if msg.is_error_frame:
             self.stats["rx_error_frames"] += 1
-        ts = self._time_source() if self._time_source is not None else msg.timestamp
-        return Frame(msg.arbitration_id, bytes(msg.data), ts, msg.is_error_frame, msg.is_remote_frame,
-                     msg.is_extended_id)
+        if self._time_source is not None:
+            msg.timestamp = self._time_source()
+        return msg
 
     def state(self) -> str:
         """The bus state as python-can reports it (``active``, ``passive``, ``error``/bus-off)."""

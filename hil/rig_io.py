@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from hil.bus import FrameIO
 from hil.params import Encoders
@@ -53,7 +53,7 @@ class Reading:
     status_time: float | None = None
     foreign_commands: int = 0
     bus_errors: int = 0
-    heartbeats: dict[str, float] = field(default_factory=dict)
+    heartbeats: dict[str, float] | None = None
 
 
 class RigInterface:

@@ -91,16 +91,13 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *, should_stop: Callab
         if cfg.lockstep:
 
             def cycle(k: int, t: float) -> bool:
-                while rig.next_due() <= t + 1e-12:
-                    due = rig.next_due()
-                    rig.poll(due)
+                # the rig's events up to this deadline (the command of the last cycle was taken then)
+                while (due := rig.next_due()) <= t + 1e-12:
                     rig.tick(due)
-                rig.poll(t)
                 rig.advance_to(t)
                 node.cycle(t, period)
-                rig.poll(t)
-                s = rig.plant.s
-                truth.append((s.theta, s.theta_dot, s.x, s.x_dot))
+                rig.poll(t)  # the command acts from now
+                truth.append(rig.plant.s.mech)
                 if tap is not None:
                     while (m := tap.recv(0)) is not None:
                         m.timestamp = t

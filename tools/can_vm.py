@@ -57,6 +57,7 @@ EXIT_TIMEOUT = 124
 EXIT_VM_FAILED = 125
 BOOT_MODULES = ("virtio_pci", "virtio_mmio", "9pnet_virtio", "9p", "overlay")
 CAN_MODULES = ("vcan", "can", "can_raw")
+OPTIONAL_MODULES = ("can_bcm",)
 OVERLAY_DIRS = ("/etc", "/root", "/tmp", "/var")
 PASSED_ENV = ("PATH", "LANG", "LC_ALL", "TZ", "CI", "VIRTUAL_ENV", "PYTHONPATH")
 MSIZE = 512000  # the largest 9p message size the virtio transport accepts
@@ -73,10 +74,12 @@ mount -t sysfs sys /sys
 mount -t devtmpfs dev /dev
 fail() { echo "can-vm-init: $*"; sync; poweroff -f; echo o > /proc/sysrq-trigger; }
 while read -r m; do insmod "$m" || fail "insmod $m failed"; done < /modules.list
+ip link set up dev lo
+ip link add dev vcan0 type vcan && ip link set up dev vcan0 || fail "cannot bring up vcan0"
 run=
 for a in $(cat /proc/cmdline); do case "$a" in hil.run=*) run="${a#hil.run=}";; esac; done
 opts="trans=virtio,version=9p2000.L,msize=@MSIZE@"
-mount -t 9p -o "ro,cache=loose,$opts" hostroot /newroot || fail "cannot mount the host root"
+mount -t 9p -o "ro,cache=none,$opts" hostroot /newroot || fail "cannot mount the host root"
 mount -t tmpfs -o mode=0755 ovl /ovl
 n=0
 hil_overlay() {
@@ -180,9 +183,6 @@ def find_prerequisites() -> tuple[dict[str, str], list[str], list[str]]:
         else:
             missing("no readable /boot/vmlinuz-* with /lib/modules/<version> holding "
                     + ", ".join(BOOT_MODULES + CAN_MODULES), "linux-image-amd64")
-    found["ip"] = shutil.which("ip") or ("busybox ip (fallback)" if busybox else "")
-    if not found["ip"]:
-        missing("ip not found", "iproute2")
     return found, problems, packages
 
 
@@ -231,10 +231,14 @@ def read_module(path: str) -> tuple[str, bytes]:
 
 
 def build_initramfs(version: str, busybox: str) -> bytes:
-    """Build the initramfs: static busybox, /init, and the modules that mount the 9p root."""
+    """Build the initramfs: static busybox, /init, the modules for the 9p root and for CAN."""
     modules: list[str] = []
-    for module in BOOT_MODULES:
-        modules += [p for p in modprobe_paths(version, module) if p not in modules]
+    for module in BOOT_MODULES + CAN_MODULES + OPTIONAL_MODULES:
+        try:
+            modules += [p for p in modprobe_paths(version, module) if p not in modules]
+        except LookupError:
+            if module not in OPTIONAL_MODULES:
+                raise
     entries: dict[str, tuple[int, bytes, tuple[int, int]]] = {}
 
     def add_dirs(path: str) -> None:
@@ -315,12 +319,6 @@ def write_run_files(run_dir: Path, command: list[str], cwd: str, results: str,
     config = [f"NONCE={nonce}"] + [f"{func} {q(path)}" for path, func in mounts]
     (run_dir / "config").write_text("\n".join(config) + "\n")
     script = f"""# written by can_vm.py for one run
-export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
-modprobe -a vcan can_raw || {{ echo "can-vm: modprobe vcan can_raw failed" >&2; exit 125; }}
-modprobe can_bcm 2>/dev/null
-IP=ip; command -v ip >/dev/null 2>&1 || IP="busybox ip"
-$IP link add dev vcan0 type vcan && $IP link set up vcan0 || \\
-  {{ echo "can-vm: could not bring up vcan0" >&2; exit 125; }}
 cd {q(cwd)} || exit 125
 echo "@@can-vm-start {nonce}@@"
 exec env -i -- {" ".join(q(f"{k}={v}") for k, v in env.items())} {shlex.join(command)} </dev/null
@@ -339,7 +337,7 @@ def qemu_command(found: dict[str, str], kernel: Path, initrd: Path, run_dir: Pat
     noise = "loglevel=7" if verbose else "quiet loglevel=0"
     append = f"console=ttyS0 {noise} panic=-1 rdinit=/init mitigations=off hil.run={run_dir}"
     return [found["qemu"], "-accel", "tcg,thread=multi", "-cpu", "max", "-machine", "q35",
-            "-m", str(mem), "-smp", str(cpus), "-nic", "none", "-nographic",
+            "-m", str(mem), "-smp", str(cpus), "-nodefaults", "-nic", "none", "-nographic",
             "-serial", "stdio", "-monitor", "none", "-no-reboot",
             "-kernel", str(kernel), "-initrd", str(initrd), "-append", append,
             *share("hostroot", "/", ",readonly=on"), *share("results", results, "")]
@@ -418,7 +416,7 @@ def run_vm(argv: list[str], nonce: str, timeout: float, verbose: bool) -> int:
     if exit_code is None or boot_at is None:
         if not verbose:
             sys.stderr.buffer.write(boot_log + pending)
-        what = "vcan0 set-up failed" if exit_code is not None else "no exit marker from the VM"
+        what = "the set-up in the VM failed" if exit_code is not None else "no exit marker"
         log(f"{what}; QEMU exited with {proc.returncode}; --verbose shows the kernel log")
         return EXIT_VM_FAILED
     log(f"vcan0 up after {boot_at - started:.1f} s; command exited {exit_code} after "

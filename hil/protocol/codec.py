@@ -1,8 +1,8 @@
 """Typed, pure encode/decode of the project's frames, from the one DBC (``pendulum.dbc``).
 
-Every byte position comes from the DBC through cantools; this module only maps records to signal
-dictionaries (field ``cart_counts`` <-> signal ``CartCount``), and adds the CRC that the DBC's comment
-defines. ``encode`` refuses out-of-range values (cantools ``strict``); ``decode`` raises
+Every bit position, scale and range comes from the DBC as cantools parses it; this module maps record
+fields to signals by name (field ``cart_count`` <-> signal ``CartCount``) and adds the CRC that the DBC's
+comment defines. ``encode`` refuses out-of-range values, never wraps them; ``decode`` raises
 :class:`ProtocolError` whose ``reason`` is a counter key: ``unknown_id``, ``bad_length``, ``bad_crc``,
 ``bad_value``. Callers count and drop; nothing here touches a bus.
 """
@@ -10,10 +10,8 @@ defines. ``encode`` refuses out-of-range values (cantools ``strict``); ``decode`
 from __future__ import annotations
 
 import enum
-import re
 from dataclasses import astuple, dataclass, fields
 from importlib import resources
-from typing import Union
 
 import cantools
 
@@ -77,7 +75,7 @@ class Heartbeat:
     counter: int
 
 
-Record = Union[EncoderSample, MotorCommand, DriverStatus, Heartbeat]
+Record = EncoderSample | MotorCommand | DriverStatus | Heartbeat
 HEARTBEAT_MESSAGES = {"hil": "HeartbeatHil", "encoder": "HeartbeatEncoder", "driver": "HeartbeatDriver"}
 
 
@@ -85,16 +83,20 @@ def _signal_name(field_name: str) -> str:
     return "".join(part.capitalize() for part in field_name.split("_"))
 
 
-def _field_name(signal_name: str) -> str:
-    return re.sub(r"(?<!^)(?=[A-Z])", "_", signal_name).lower()
+def crc8_sae_j1850(data: bytes, *, register: int = 0xFF) -> int:
+    """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, no reflection, xor-out 0xFF (check("123456789") = 0x4B).
 
-
-def crc8_sae_j1850(data: bytes) -> int:
-    """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, no reflection, xor-out 0xFF (check("123456789") = 0x4B)."""
-    crc = 0xFF
+    ``register`` continues a CRC whose earlier bytes were already fed (see :func:`crc8_register`).
+    """
+    table = _CRC_TABLE
     for byte in data:
-        crc = _CRC_TABLE[crc ^ byte]
-    return crc ^ 0xFF
+        register = table[register ^ byte]
+    return register ^ 0xFF
+
+
+def crc8_register(prefix: bytes) -> int:
+    """The CRC-8/SAE-J1850 shift register after feeding ``prefix`` (before the final xor)."""
+    return crc8_sae_j1850(prefix) ^ 0xFF
 
 
 def _crc_table() -> list[int]:
@@ -110,75 +112,103 @@ def _crc_table() -> list[int]:
 _CRC_TABLE = _crc_table()
 
 
+@dataclass(frozen=True, slots=True)
+class _Field:
+    """One signal's place in the payload, compiled from the DBC (little-endian integer signals)."""
+
+    name: str
+    start: int
+    length: int
+    signed: bool
+    scale: float
+    offset: float
+    minimum: float
+    maximum: float
+
+    @property
+    def mask(self) -> int:
+        return (1 << self.length) - 1
+
+    @property
+    def integer(self) -> bool:
+        return self.scale == 1 and self.offset == 0
+
+
 class _MessageCodec:
-    """One DBC message: its record type, signal names and (if it has a CRC field) the CRC placement."""
+    """One DBC message compiled to shifts and masks: its record type, signal layout and CRC field.
+
+    cantools parses the DBC; the layout (start bit, length, sign, scale, offset, range of every signal)
+    is read from its parse. Encoding is then a handful of integer operations per signal, several times
+    faster than ``Message.encode``; the tests check it byte for byte against cantools.
+    """
 
     def __init__(self, message: cantools.database.Message, record: type, fixed: dict[str, object]) -> None:
         self.message = message
+        self.name = message.name
         self.frame_id = message.frame_id
         self.length = message.length
         self.record = record
         self.fixed = fixed
-        names = {s.name for s in message.signals}
-        self.has_crc = "CRC" in names
+        by_name = {}
+        for sig in message.signals:
+            if sig.byte_order != "little_endian" or sig.is_float or sig.is_multiplexer or sig.multiplexer_ids:
+                raise RuntimeError(f"{message.name}.{sig.name}: only plain little-endian integer signals")
+            by_name[sig.name] = _Field(sig.name, sig.start, sig.length, sig.is_signed, float(sig.scale),
+                                       float(sig.offset), float(sig.minimum), float(sig.maximum))
+        self.crc = by_name.pop("CRC", None)
         self.fields = [f.name for f in fields(record) if f.name not in fixed]
         self.bool_fields = {f.name for f in fields(record) if f.type == "bool"}
-        self.signals = [_signal_name(f) for f in self.fields]
-        by_name = {s.name: s for s in message.signals}
-        self.ranges = [(sig, by_name[sig].minimum, by_name[sig].maximum) for sig in self.signals]
-        missing = set(self.signals) - names
+        missing = {_signal_name(f) for f in self.fields} - set(by_name)
         if missing:  # pragma: no cover - a DBC/record mismatch is a programming error
             raise RuntimeError(f"{message.name}: DBC lacks signals {missing}")
+        self.layout = [(f, by_name[_signal_name(f)]) for f in self.fields]
         self.id_bytes = self.frame_id.to_bytes(2, "big")
-        if self.has_crc:
-            zero = {s.name: 0 for s in message.signals}
-            base = int.from_bytes(message.encode(zero, scaling=False, strict=False), "little")
-            self.crc_placed = [
-                int.from_bytes(message.encode({**zero, "CRC": v}, scaling=False, strict=False), "little") ^ base
-                for v in range(256)
-            ]
-            self.crc_mask = self.crc_placed[0xFF]
+        self.crc_register = crc8_register(self.id_bytes)  # the ID bytes never change: feed them once
+        names = [f.name for f in fields(record)]
+        self.fixed_args = [(names.index(k), v) for k, v in fixed.items()]
+        self.decoders = [(f.start, f.mask, f.length if f.signed else 0, attr in self.bool_fields,
+                          None if f.integer else (f.scale, f.offset)) for attr, f in self.layout]
+        self.crc_clear = ~(self.crc.mask << self.crc.start) if self.crc else -1
 
-    def crc_of(self, data: bytes) -> int:
-        cleared = (int.from_bytes(data, "little") & ~self.crc_mask).to_bytes(self.length, "little")
-        return crc8_sae_j1850(self.id_bytes + cleared)
+    def crc_of(self, word: int) -> int:
+        """CRC-8 over the ID bytes and the payload ``word`` with its CRC field cleared."""
+        return crc8_sae_j1850((word & self.crc_clear).to_bytes(self.length, "little"), register=self.crc_register)
 
     def encode(self, rec: Record) -> bytes:
-        values = {}
-        for f, (sig, lo, hi) in zip(self.fields, self.ranges):
-            val = getattr(rec, f)
-            if isinstance(val, bool):
-                val = int(val)
-            # range check here (NaN fails it too), so cantools can skip its slower strict mode
-            if not (isinstance(val, (int, float)) and lo <= val <= hi):
-                raise ProtocolError(
-                    f"{self.message.name}.{sig}: {val!r} is outside [{lo}, {hi}]", "bad_value"
-                )
-            values[sig] = val
-        if self.has_crc:
-            values["CRC"] = 0
-        try:
-            data = self.message.encode(values, strict=False)
-        except (cantools.database.EncodeError, ValueError, TypeError) as err:  # pragma: no cover
-            raise ProtocolError(f"{self.message.name}: cannot encode {rec!r}: {err}", "bad_value") from err
-        if self.has_crc:
-            word = int.from_bytes(data, "little") | self.crc_placed[self.crc_of(data)]
-            data = word.to_bytes(self.length, "little")
-        return data
+        word = 0
+        for attr, f in self.layout:
+            val = getattr(rec, attr)
+            # the range check also refuses NaN and non-numbers; nothing is wrapped silently
+            if not (isinstance(val, (int, float)) and f.minimum <= val <= f.maximum):
+                raise ProtocolError(f"{self.name}.{f.name}: {val!r} is outside [{f.minimum:g}, {f.maximum:g}]",
+                                    "bad_value")
+            raw = int(val) if f.integer else round((val - f.offset) / f.scale)
+            word |= (raw & f.mask) << f.start
+        if self.crc is not None:
+            word |= self.crc_of(word) << self.crc.start
+        return word.to_bytes(self.length, "little")
 
     def decode(self, data: bytes) -> Record:
         if len(data) != self.length:
-            raise ProtocolError(
-                f"{self.message.name} (0x{self.frame_id:03X}): length {len(data)}, expected {self.length}",
-                "bad_length",
-            )
-        raw = self.message.decode(data, decode_choices=False, scaling=True)
-        if self.has_crc and raw["CRC"] != self.crc_of(data):
-            raise ProtocolError(f"{self.message.name} (0x{self.frame_id:03X}): CRC mismatch", "bad_crc")
-        kwargs = dict(self.fixed)
-        for f, sig in zip(self.fields, self.signals):
-            kwargs[f] = bool(raw[sig]) if f in self.bool_fields else raw[sig]
-        return self.record(**kwargs)
+            raise ProtocolError(f"{self.name} (0x{self.frame_id:03X}): length {len(data)}, expected {self.length}",
+                                "bad_length")
+        word = int.from_bytes(data, "little")
+        if self.crc is not None and (word >> self.crc.start) & self.crc.mask != self.crc_of(word):
+            raise ProtocolError(f"{self.name} (0x{self.frame_id:03X}): CRC mismatch", "bad_crc")
+        args: list[object] = []
+        for start, mask, signed_bits, is_bool, scaling in self.decoders:
+            raw = (word >> start) & mask
+            if signed_bits and raw >> (signed_bits - 1):
+                raw -= 1 << signed_bits
+            if is_bool:
+                args.append(bool(raw))
+            elif scaling is None:
+                args.append(raw)
+            else:
+                args.append(raw * scaling[0] + scaling[1])
+        for index, value in self.fixed_args:
+            args.insert(index, value)
+        return self.record(*args)
 
 
 class Codec:
