@@ -52,6 +52,7 @@ class Rig:
         self._rng = random.Random(seed)
         self._disturbance = 0.0
         self.on_sample: Callable[[float], None] | None = None
+        self.stalls: list[float] = []  # host stalls the rig's own clock paused through [s] (run_realtime)
 
     @property
     def t(self) -> float:
@@ -103,23 +104,57 @@ class Rig:
             "driver": {"accepted": self.driver.accepted, "rejected": self.driver.rejected,
                        "watchdog_trips": self.driver.trips, "enabled": self.driver.enabled},
             "end_stop_impacts": self.plant.s.impacts,
+            "host_stalls": {"count": len(self.stalls), "max_s": max(self.stalls, default=0.0)},
             "io": dict(self.io.stats),
         }
 
 
+class StallCompensatedClock:
+    """The simulated rig's time: a real clock that pauses through stalls of the simulating host.
+
+    The rig's loop reads the time at least every few milliseconds; a gap over ``max_gap`` [s] between
+    two :meth:`now` calls means the host did not run the process at all (a VM stall). A real rig
+    would not have paused, but a simulated one did not simulate that time either, so instead of
+    integrating it in one lump (and tripping its own watchdog on a command stream that was frozen
+    with it), its clock skips all of the gap beyond ``max_gap``. Each such gap is recorded.
+    """
+
+    def __init__(self, clock: Any, max_gap: float = 0.005) -> None:
+        self.clock = clock
+        self.max_gap = max_gap
+        self.offset = 0.0
+        self.stalls: list[float] = []
+        self._last = clock.now()
+
+    def now(self) -> float:
+        """Compensated time [s]; monotonic; a gap since the last call over ``max_gap`` is cut to it."""
+        raw = self.clock.now()
+        gap = raw - self._last
+        if gap > self.max_gap:
+            self.offset += gap - self.max_gap
+            self.stalls.append(gap)
+        self._last = raw
+        return raw - self.offset
+
+
 def run_realtime(rig: Rig, clock: Any, *, until: float | None = None, should_stop: Callable[[], bool] = lambda: False,
-                 rx_wait_max: float = 0.005) -> None:
+                 rx_wait_max: float = 0.002, max_gap: float = 0.005) -> None:
     """The rig's own loop on a real bus: wake for each frame or the next due send, whichever is first.
 
-    ``clock`` has ``now()``; waiting happens inside the bus's ``recv(timeout)``.
+    ``clock`` has ``now()``; waiting happens inside the bus's ``recv(timeout)``, never longer than
+    ``rx_wait_max``. The rig runs on a :class:`StallCompensatedClock` over ``clock`` (``max_gap``);
+    the stalls it paused through end up in ``rig.stalls``. ``until`` is on ``clock``.
     """
+    comp = StallCompensatedClock(clock, max_gap=max_gap)
+    comp.offset = clock.now() - rig.t  # continue from the rig's own time
+    comp.stalls = rig.stalls
     while not should_stop():
-        now = clock.now()
-        if until is not None and now >= until:
+        if until is not None and clock.now() >= until:
             return
+        now = comp.now()
         wait = min(max(0.0, rig.next_due() - now), rx_wait_max)
         frame = rig.io.recv(wait)
-        now = clock.now()
+        now = comp.now()
         if frame is not None:
             rig.handle(frame, now)
         if now >= rig.next_due():

@@ -133,11 +133,12 @@ class FrameIO:
     controller and the rig compare times on one clock.
     """
 
-    def __init__(self, bus: can.BusABC, *, time_source: Any = None) -> None:
+    def __init__(self, bus: can.BusABC, *, time_source: Any = None, listener: can.Listener | None = None) -> None:
         self.bus = bus
         self.stats: Counter[str] = Counter()
         self.last_error: str | None = None
         self._time_source = time_source
+        self.listener = listener  # e.g. a can.Logger: sees every frame sent and received here
 
     def send(self, arbitration_id: int, data: bytes) -> bool:
         """Send one classic 11-bit data frame; False (and counted) when the backend refuses it."""
@@ -149,6 +150,10 @@ class FrameIO:
             self.last_error = f"send 0x{arbitration_id:03X}: {err}"
             return False
         self.stats["tx"] += 1
+        if self.listener is not None:
+            msg.timestamp = self._time_source() if self._time_source is not None else msg.timestamp
+            msg.is_rx = False
+            self.listener.on_message_received(msg)
         return True
 
     def recv(self, timeout: float = 0.0) -> can.Message | None:
@@ -166,6 +171,8 @@ class FrameIO:
             self.stats["rx_error_frames"] += 1
         if self._time_source is not None:
             msg.timestamp = self._time_source()
+        if self.listener is not None:
+            self.listener.on_message_received(msg)
         return msg
 
     def state(self) -> str:

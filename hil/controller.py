@@ -56,6 +56,7 @@ class Supervision:
     stale_time: float
     v_limit: float
     max_bus_errors: int = 10
+    stale_cycles: int = 5
 
     @classmethod
     def from_params(cls, p: RigParams) -> Supervision:
@@ -84,6 +85,7 @@ class Controller:
         self.u = 0.0
         self.bus_errors = 0
         self.last_sample_ref = 0
+        self.cycles_without_sample = 0
 
     # -- transitions -----------------------------------------------------------------------------
     def arm(self) -> None:
@@ -114,7 +116,11 @@ class Controller:
         if self.bus_errors > self.sup.max_bus_errors:
             self._fault(t, f"bus errors ({self.bus_errors})")
             return
-        fresh = r.last_sample_time is not None and t - r.last_sample_time <= self.sup.stale_time
+        # stale: no new sample for stale_time AND for stale_cycles cycles actually run. The second
+        # condition keeps a stall of this process (cycles not run) from passing for a dead encoder.
+        self.cycles_without_sample = 0 if r.sample is not None else self.cycles_without_sample + 1
+        fresh = r.last_sample_time is not None and (
+            t - r.last_sample_time <= self.sup.stale_time or self.cycles_without_sample < self.sup.stale_cycles)
         if self.mode == Mode.IDLE:
             if fresh and self.auto_arm:
                 self.mode = Mode.ARMED

@@ -32,9 +32,14 @@ def wrap_angle(theta: float) -> float:
 
 
 def calibrate(enc: Encoders, sample: EncoderSample) -> tuple[float, float]:
-    """(theta [rad] wrapped to (-pi, pi], x [m]) from raw counts, by the rig's calibration."""
-    x = enc.cart_sign * sample.cart_count * enc.cart_m_per_count + enc.cart_offset_m
-    theta = enc.pend_sign * sample.pend_count * enc.pend_rad_per_count + enc.pend_offset_rad
+    """(theta [rad] wrapped to (-pi, pi], x [m]) from raw counts, by the rig's calibration.
+
+    A count n means the shaft is somewhere in [n, n + 1) counts: the centre, n + 1/2, is the unbiased
+    reading (taking n itself biases every reading by half a count, which an LQR turns into a standing
+    cart offset of K_theta / K_x times that bias).
+    """
+    x = enc.cart_sign * (sample.cart_count + 0.5) * enc.cart_m_per_count + enc.cart_offset_m
+    theta = enc.pend_sign * (sample.pend_count + 0.5) * enc.pend_rad_per_count + enc.pend_offset_rad
     return wrap_angle(theta), x
 
 

@@ -12,6 +12,7 @@ Both sides go through the same codec, nodes and hardware interface as on a real 
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 import uuid
@@ -49,6 +50,7 @@ class SimConfig:
     disturbance: float = 0.0
     trace: str | None = None
     spin: float = 0.0
+    single_core: bool = True
 
 
 @dataclass
@@ -106,6 +108,10 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *, should_stop: Callab
 
             timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=t0, should_stop=stop_requested)
         else:
+            # Real time, in one process: both threads on one core. The GIL lets only one run at a time
+            # anyway; on one core a stall of the (virtual) CPU freezes rig and controller together,
+            # where on two the rig could freeze alone and the controller would rightly see stale data.
+            saved_affinity = _pin_to_one_core() if cfg.single_core else None
             done = threading.Event()
             rig_thread = threading.Thread(target=run_realtime, args=(rig, clock),
                                           kwargs={"should_stop": done.is_set}, daemon=True, name="rig")
@@ -128,6 +134,8 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *, should_stop: Callab
                 rig_thread.join(timeout=2.0)
                 if notifier is not None:
                     notifier.stop()
+                if saved_affinity is not None:
+                    os.sched_setaffinity(0, saved_affinity)
         if cfg.lockstep:
             node.safe_stop(clock.now(), "end of run")
             rig.poll(clock.now())
@@ -144,6 +152,15 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *, should_stop: Callab
     wall = time.perf_counter() - wall0
     summary = summarize(node, rig, timing, sim_seconds=timing.cycles * period, wall_seconds=wall, rate=cfg.rate)
     return SimResult(node=node, rig=rig, timing=timing, summary=summary)
+
+
+def _pin_to_one_core() -> set[int] | None:
+    """Pin the calling thread (and threads it starts later) to one allowed CPU; returns the old set."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    old = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {max(old)})
+    return old
 
 
 def frame_counts(node: ControlNode, rig: Rig) -> dict[str, Any]:
@@ -195,6 +212,7 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
         "max_abs_voltage_v": float(np.max(np.abs(tel["voltage"]))) if tel["voltage"].size else 0.0,
         "voltage_limit_v": node.ctl.sup.v_limit,
         "end_stop_impacts": rig.plant.s.impacts,
+        "host_stalls": {"count": len(rig.stalls), "max_s": max(rig.stalls, default=0.0)},
         "cycles": timing.cycles,
         "rate_hz": rate,
         "deadline_misses": timing.misses,

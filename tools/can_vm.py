@@ -34,6 +34,7 @@ Kernel and initramfs are built once and cached in ``$XDG_CACHE_HOME/pendulum-hil
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gzip
 import hashlib
 import lzma
@@ -79,7 +80,7 @@ ip link add dev vcan0 type vcan && ip link set up dev vcan0 || fail "cannot brin
 run=
 for a in $(cat /proc/cmdline); do case "$a" in hil.run=*) run="${a#hil.run=}";; esac; done
 opts="trans=virtio,version=9p2000.L,msize=@MSIZE@"
-mount -t 9p -o "ro,cache=none,$opts" hostroot /newroot || fail "cannot mount the host root"
+mount -t 9p -o "ro,cache=loose,$opts" hostroot /newroot || fail "cannot mount the host root"
 mount -t tmpfs -o mode=0755 ovl /ovl
 n=0
 hil_overlay() {
@@ -97,6 +98,9 @@ mount -t devpts -o gid=5,mode=620,ptmxmode=666 devpts /newroot/dev/pts
 mount -t tmpfs -o mode=1777 shm /newroot/dev/shm
 mount -t tmpfs -o mode=0755 run /newroot/run
 hostname can-vm
+printf '#!/bin/sh\nexec chroot /newroot /sbin/modprobe "$@"\n' > /bin/host-modprobe
+chmod 755 /bin/host-modprobe
+echo /bin/host-modprobe > /proc/sys/kernel/modprobe  # module autoloading uses the host's kmod
 chroot /newroot /bin/sh "$run/command.sh"
 rc=$?
 sync
@@ -116,8 +120,9 @@ def modprobe_paths(version: str, module: str) -> list[str]:
 
     Raises ``LookupError`` when modprobe does not know the module.
     """
-    result = subprocess.run(["modprobe", "-S", version, "--show-depends", module],
-                            capture_output=True, text=True, check=False)
+    result = subprocess.run(
+        ["modprobe", "-S", version, "--show-depends", module], capture_output=True, text=True, check=False
+    )
     if result.returncode != 0:
         raise LookupError(result.stderr.strip() or f"module {module} not found")
     return [line.split()[1] for line in result.stdout.splitlines() if line.startswith("insmod ")]
@@ -132,7 +137,7 @@ def is_static_elf(path: Path) -> bool:
     if data[:5] != b"\x7fELF\x02":
         return False
     order = "<" if data[5] == 1 else ">"
-    phoff, = struct.unpack_from(order + "Q", data, 32)
+    (phoff,) = struct.unpack_from(order + "Q", data, 32)
     phentsize, phnum = struct.unpack_from(order + "HH", data, 54)
     types = (struct.unpack_from(order + "I", data, phoff + i * phentsize)[0] for i in range(phnum))
     return 3 not in types  # PT_INTERP
@@ -158,32 +163,41 @@ def find_prerequisites() -> tuple[dict[str, str], list[str], list[str]]:
         found["qemu"] = qemu
     else:
         missing("qemu-system-x86_64 not found", "qemu-system-x86")
-    busybox = next((p for p in (Path("/bin/busybox"), Path("/usr/bin/busybox"))
-                    if is_static_elf(p)), None)
+    busybox = next((p for p in (Path("/bin/busybox"), Path("/usr/bin/busybox")) if is_static_elf(p)), None)
     if busybox:
         found["busybox"] = str(busybox)
     else:
         missing("no statically linked busybox", "busybox-static")
     if shutil.which("modprobe") is None:
         missing("modprobe not found", "kmod")
-    else:
-        kernels = sorted(Path("/boot").glob("vmlinuz-*"), key=lambda p: natural_key(p.name),
-                         reverse=True)
-        for kernel in kernels:
-            version = kernel.name.removeprefix("vmlinuz-")
-            if not os.access(kernel, os.R_OK) or not Path("/lib/modules", version).is_dir():
-                continue
-            try:
-                for module in BOOT_MODULES + CAN_MODULES:
-                    modprobe_paths(version, module)
-            except LookupError:
-                continue
+    kernels = sorted(Path("/boot").glob("vmlinuz-*"), key=lambda p: natural_key(p.name), reverse=True)
+    for kernel in kernels:
+        version = kernel.name.removeprefix("vmlinuz-")
+        if os.access(kernel, os.R_OK) and kernel_modules(version) >= {
+            m.replace("-", "_") for m in BOOT_MODULES + CAN_MODULES
+        }:
             found["kernel"], found["version"] = str(kernel), version
             break
-        else:
-            missing("no readable /boot/vmlinuz-* with /lib/modules/<version> holding "
-                    + ", ".join(BOOT_MODULES + CAN_MODULES), "linux-image-amd64")
+    else:
+        missing(
+            "no readable /boot/vmlinuz-* with /lib/modules/<version> holding " + ", ".join(BOOT_MODULES + CAN_MODULES),
+            "linux-image-amd64",
+        )
     return found, problems, packages
+
+
+def kernel_modules(version: str) -> set[str]:
+    """Return the names of the modules (loadable or built in) of kernel ``version``."""
+    names = set()
+    for index in ("modules.dep", "modules.builtin"):
+        try:
+            lines = Path("/lib/modules", version, index).read_text().splitlines()
+        except OSError:
+            continue
+        for line in lines:
+            name = line.split(":", 1)[0].rsplit("/", 1)[-1]
+            names.add(re.sub(r"\.ko(\.\w+)?$", "", name).replace("-", "_"))
+    return names
 
 
 def natural_key(text: str) -> list[object]:
@@ -193,8 +207,10 @@ def natural_key(text: str) -> list[object]:
 
 def extract_vmlinux(bzimage: bytes) -> bytes | None:
     """Return the uncompressed ELF kernel embedded in a bzImage, or None if not found."""
-    for magic, unpack in ((b"\xfd7zXZ\x00", lambda d: lzma.LZMADecompressor().decompress(d)),
-                          (b"\x1f\x8b\x08", lambda d: zlib.decompressobj(31).decompress(d))):
+    for magic, unpack in (
+        (b"\xfd7zXZ\x00", lambda d: lzma.LZMADecompressor().decompress(d)),
+        (b"\x1f\x8b\x08", lambda d: zlib.decompressobj(31).decompress(d)),
+    ):
         start = bzimage.find(magic)
         while start != -1:
             try:
@@ -207,8 +223,7 @@ def extract_vmlinux(bzimage: bytes) -> bytes | None:
     return None
 
 
-def cpio_entry(name: str, mode: int, data: bytes = b"", rdev: tuple[int, int] = (0, 0),
-               ino: int = 0) -> bytes:
+def cpio_entry(name: str, mode: int, data: bytes = b"", rdev: tuple[int, int] = (0, 0), ino: int = 0) -> bytes:
     """Encode one entry of a "newc" cpio archive."""
     encoded = name.encode() + b"\0"
     fields = (ino, mode, 0, 0, 1, 0, len(data), 0, 0, rdev[0], rdev[1], len(encoded), 0)
@@ -258,8 +273,10 @@ def build_initramfs(version: str, busybox: str) -> bytes:
         entries[name.lstrip("/")] = (0o100644, data, (0, 0))
         listed.append(name)
     entries["modules.list"] = (0o100644, ("\n".join(listed) + "\n").encode(), (0, 0))
-    archive = [cpio_entry(name, mode, data, rdev, ino)
-               for ino, (name, (mode, data, rdev)) in enumerate(sorted(entries.items()), 1)]
+    archive = [
+        cpio_entry(name, mode, data, rdev, ino)
+        for ino, (name, (mode, data, rdev)) in enumerate(sorted(entries.items()), 1)
+    ]
     return b"".join(archive) + cpio_entry("TRAILER!!!", 0)
 
 
@@ -289,8 +306,7 @@ def prepare_boot_files(found: dict[str, str]) -> tuple[Path, Path]:
         if elf is not None:
             write_atomic(vmlinux, elf)
         else:
-            log(f"could not extract an uncompressed PVH kernel from {kernel}; booting the "
-                "bzImage (about 3 s slower)")
+            log(f"could not extract an uncompressed PVH kernel from {kernel}; booting the bzImage (about 3 s slower)")
         write_atomic(initrd, build_initramfs(version, found["busybox"]))
     return (vmlinux if vmlinux.exists() else kernel), initrd
 
@@ -302,8 +318,7 @@ def write_atomic(path: Path, data: bytes) -> None:
     tmp.replace(path)
 
 
-def write_run_files(run_dir: Path, command: list[str], cwd: str, results: str,
-                    env: dict[str, str], nonce: str) -> None:
+def write_run_files(run_dir: Path, command: list[str], cwd: str, results: str, env: dict[str, str], nonce: str) -> None:
     """Write the guest's mount plan (``config``) and the command script (``command.sh``)."""
     q = shlex.quote
     mounts = [(d, "hil_overlay") for d in map(os.path.realpath, OVERLAY_DIRS) if os.path.isdir(d)]
@@ -326,27 +341,39 @@ exec env -i -- {" ".join(q(f"{k}={v}") for k, v in env.items())} {shlex.join(com
     (run_dir / "command.sh").write_text(script)
 
 
-def qemu_command(found: dict[str, str], kernel: Path, initrd: Path, run_dir: Path,
-                 results: str, mem: int, cpus: int, verbose: bool) -> list[str]:
+def qemu_command(
+    found: dict[str, str], kernel: Path, initrd: Path, run_dir: Path, results: str, mem: int, cpus: int, verbose: bool
+) -> list[str]:
     """Return the QEMU command line: software emulation, no network, serial on stdio."""
+
     def share(tag: str, path: str, extra: str) -> list[str]:
         escaped = path.replace(",", ",,")
-        return ["-fsdev", f"local,id={tag},path={escaped},security_model=none,"
-                f"multidevs=remap{extra}", "-device", f"virtio-9p-pci,fsdev={tag},mount_tag={tag}"]
+        return [
+            "-fsdev",
+            f"local,id={tag},path={escaped},security_model=none,multidevs=remap{extra}",
+            "-device",
+            f"virtio-9p-pci,fsdev={tag},mount_tag={tag}",
+        ]
 
     noise = "loglevel=7" if verbose else "quiet loglevel=0"
     append = f"console=ttyS0 {noise} panic=-1 rdinit=/init mitigations=off hil.run={run_dir}"
-    return [found["qemu"], "-accel", "tcg,thread=multi", "-cpu", "max", "-machine", "q35",
-            "-m", str(mem), "-smp", str(cpus), "-nodefaults", "-nic", "none", "-nographic",
-            "-serial", "stdio", "-monitor", "none", "-no-reboot",
-            "-kernel", str(kernel), "-initrd", str(initrd), "-append", append,
-            *share("hostroot", "/", ",readonly=on"), *share("results", results, "")]
+    fixed = "-accel tcg,thread=multi -cpu max -machine q35 -nodefaults -nic none -nographic"
+    fixed += " -serial stdio -monitor none -no-reboot"
+    return [
+        found["qemu"],
+        *fixed.split(),
+        *("-m", str(mem), "-smp", str(cpus)),
+        *("-kernel", str(kernel), "-initrd", str(initrd), "-append", append),
+        *share("hostroot", "/", ",readonly=on"),
+        *share("results", results, ""),
+    ]
 
 
 def die_with_parent() -> None:
     """In the QEMU child: ask the kernel to SIGKILL it if this script dies (PR_SET_PDEATHSIG)."""
     try:
         import ctypes
+
         ctypes.CDLL(None).prctl(1, signal.SIGKILL)
     except (OSError, AttributeError):
         pass
@@ -360,8 +387,7 @@ def raise_interrupt(signum: int, _frame: object) -> None:
 def run_vm(argv: list[str], nonce: str, timeout: float, verbose: bool) -> int:
     """Start QEMU, stream the guest's output to stdout and return the guest command's code."""
     started = time.monotonic()
-    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            preexec_fn=die_with_parent)
+    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, preexec_fn=die_with_parent)
     assert proc.stdout is not None
     fd, pending, boot_log = proc.stdout.fileno(), b"", b""
     boot_at: float | None = None
@@ -396,11 +422,10 @@ def run_vm(argv: list[str], nonce: str, timeout: float, verbose: bool) -> int:
                 match = EXIT_RE.search(line)
                 if match and match.group(1).decode() == nonce:
                     exit_code = int(match.group(2))
-                    line = line[:match.start()]
+                    line = line[: match.start()]
                 if boot_at is not None:
                     out.write(line)
-            if boot_at is not None and pending and b"@" not in pending \
-                    and not pending.endswith(b"\r"):
+            if boot_at is not None and pending and b"@" not in pending and not pending.endswith(b"\r"):
                 out.write(pending)
                 pending = b""
             out.flush()
@@ -419,23 +444,25 @@ def run_vm(argv: list[str], nonce: str, timeout: float, verbose: bool) -> int:
         what = "the set-up in the VM failed" if exit_code is not None else "no exit marker"
         log(f"{what}; QEMU exited with {proc.returncode}; --verbose shows the kernel log")
         return EXIT_VM_FAILED
-    log(f"vcan0 up after {boot_at - started:.1f} s; command exited {exit_code} after "
-        f"{ended - boot_at:.1f} s")
+    log(f"booted, vcan0 up, in {boot_at - started:.1f} s; command exited {exit_code} after {ended - boot_at:.1f} s")
     return exit_code
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     """Parse the command line; COMMAND follows ``--``."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--timeout", type=float, default=900, help="seconds (default 900)")
     parser.add_argument("--mem", type=int, default=2048, help="guest memory in MB")
     parser.add_argument("--cpus", type=int, default=2, help="guest CPUs")
-    parser.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
-                        help="set a variable for COMMAND (repeatable)")
+    parser.add_argument(
+        "--env", action="append", default=[], metavar="KEY=VALUE", help="set a variable for COMMAND (repeatable)"
+    )
     parser.add_argument("--cwd", default=os.getcwd(), help="working directory (default: .)")
-    parser.add_argument("--results", help="writable host dir shared at the same path "
-                        "(default: a fresh temporary directory)")
+    parser.add_argument(
+        "--results", help="writable host dir shared at the same path (default: a fresh temporary directory)"
+    )
     parser.add_argument("--verbose", "-v", action="store_true", help="show the kernel log")
     parser.add_argument("--check", action="store_true", help="only check the prerequisites")
     parser.add_argument("command", nargs=argparse.REMAINDER, help="-- COMMAND [ARGS...]")
@@ -475,16 +502,21 @@ def main(argv: list[str] | None = None) -> int:
     os.makedirs(results, exist_ok=True)
     results = os.path.realpath(results)
     env = {k: os.environ[k] for k in PASSED_ENV if k in os.environ}
-    env.update(HOME="/root", TERM=os.environ.get("TERM", "dumb") if sys.stdout.isatty()
-               else "dumb", PENDULUM_HIL_IN_VM="1", PENDULUM_HIL_RESULTS=results)
+    env.update(
+        HOME="/root",
+        TERM=os.environ.get("TERM", "dumb") if sys.stdout.isatty() else "dumb",
+        PENDULUM_HIL_IN_VM="1",
+        PENDULUM_HIL_RESULTS=results,
+    )
     env.update(item.split("=", 1) for item in args.env)
     nonce = secrets.token_hex(8)
     signal.signal(signal.SIGTERM, raise_interrupt)
     signal.signal(signal.SIGINT, raise_interrupt)
     runs = cache_root() / "runs"
-    for stale in runs.glob("*") if runs.is_dir() else ():  # left behind by a killed run
-        if time.time() - stale.stat().st_mtime > 86400:
-            shutil.rmtree(stale, ignore_errors=True)
+    for stale in runs.glob("*"):  # left behind by a killed run
+        with contextlib.suppress(OSError):
+            if time.time() - stale.stat().st_mtime > 86400:
+                shutil.rmtree(stale, ignore_errors=True)
     run_dir = runs / nonce
     try:
         kernel, initrd = prepare_boot_files(found)
@@ -493,9 +525,11 @@ def main(argv: list[str] | None = None) -> int:
             log(f"the cache path {run_dir} must not contain white space")
             return EXIT_VM_FAILED
         write_run_files(run_dir, args.command, cwd, results, env, nonce)
-        argv = qemu_command(found, kernel, initrd, run_dir, results, args.mem, args.cpus,
-                            args.verbose)
+        argv = qemu_command(found, kernel, initrd, run_dir, results, args.mem, args.cpus, args.verbose)
         return run_vm(argv, nonce, args.timeout, args.verbose)
+    except (OSError, LookupError, subprocess.CalledProcessError) as err:
+        log(f"cannot prepare the VM: {err}")
+        return EXIT_VM_FAILED
     except KeyboardInterrupt as interrupt:
         log("interrupted; QEMU killed")
         return 143 if interrupt.args == (signal.SIGTERM,) else 130

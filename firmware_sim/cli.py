@@ -1,0 +1,86 @@
+"""``firmware-sim``: the simulated rig (encoder node + motor driver + physics) on any python-can bus.
+
+Runs in real time until ``--duration`` or SIGINT/SIGTERM; prints what it sent and received.
+Exit codes: 0 normal end, 2 usage or configuration errors (bad parameters, a bus that cannot open).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from collections.abc import Sequence
+
+from firmware_sim.rig import Rig, run_realtime
+from hil import params as params_mod
+from hil.bus import FrameIO, add_bus_arguments, bus_from_args, id_filters
+from hil.cli import _finite, _Parser, _positive
+from hil.errors import HilError
+from hil.loop import RealClock
+from hil.protocol import default_codec
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``firmware-sim`` argument parser."""
+    p = _Parser(prog="firmware-sim", description="Simulated inverted-pendulum rig on a CAN bus.")
+    add_bus_arguments(p)
+    p.add_argument("--params", default="default", metavar="PRESET|FILE", help="rig parameters (preset or TOML)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one parameter (repeatable)")
+    p.add_argument("--theta0", type=_finite, default=0.0, help="initial angle from upright [rad]")
+    p.add_argument("--x0", type=_finite, default=0.0, help="initial cart position [m]")
+    p.add_argument("--duration", type=_positive, default=None, help="seconds to run (default: until SIGINT)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (disturbances)")
+    p.add_argument("--disturbance", type=_finite, default=0.0, help="random force on the cart, std [N]")
+    p.add_argument("--json", action="store_true", help="print the final counters as JSON")
+    return p
+
+
+def rig_filters() -> list[dict[str, int]]:
+    """Kernel filters for what the rig takes: the motor command (and the controller's heartbeat)."""
+    ids = default_codec().ids
+    return id_filters([ids["MotorCommand"], ids["HeartbeatHil"]])
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``firmware-sim``."""
+    args = build_parser().parse_args(argv)
+    stop: list[str] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, frame: stop.append(signal.Signals(signum).name))
+    try:
+        p = params_mod.load(args.params)
+        if args.overrides:
+            p = params_mod.override(p, args.overrides)
+        bus = bus_from_args(args, can_filters=rig_filters())
+    except HilError as err:
+        print(f"firmware-sim: error: {err}", file=sys.stderr)
+        return 2
+    clock = RealClock()
+    io = FrameIO(bus, time_source=clock.now)
+    try:
+        rig = Rig(p, io, theta0=args.theta0, x0=args.x0, disturbance_std=args.disturbance, seed=args.seed,
+                  t0=clock.now())
+    except ValueError as err:
+        io.shutdown()
+        print(f"firmware-sim: error: {err}", file=sys.stderr)
+        return 2
+    until = clock.now() + args.duration if args.duration else None
+    wall0 = time.perf_counter()
+    try:
+        run_realtime(rig, clock, until=until, should_stop=lambda: bool(stop))
+    finally:
+        io.shutdown()
+    s = rig.plant.s
+    out = {"seconds": time.perf_counter() - wall0, "stopped_by": stop[0] if stop else "duration", **rig.stats(),
+           "final": {"theta_rad": s.theta, "x_m": s.x, "at_end_stop": s.at_stop}}
+    print(json.dumps(out, indent=2) if args.json else
+          f"firmware-sim: {out['seconds']:.1f} s, sent {out['sent']}, received {out['received']}, "
+          f"theta {s.theta:.4f} rad, x {s.x:.4f} m, end-stop impacts {s.impacts}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
