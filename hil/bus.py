@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import time
 from collections import Counter
 from typing import Any
 
@@ -100,6 +101,18 @@ def bus_from_args(args: argparse.Namespace, *, can_filters: list[dict[str, int]]
     )
 
 
+def wall_offset(now: Any) -> float:
+    """Wall time (``time.time``, the stamp python-can backends give) minus ``now()`` [s], best of 5 reads."""
+    best, offset = float("inf"), 0.0
+    for _ in range(5):
+        a = now()
+        w = time.time()
+        b = now()
+        if b - a < best:
+            best, offset = b - a, w - (a + b) / 2
+    return offset
+
+
 def id_filters(ids: list[int]) -> list[dict[str, int]]:
     """Exact-match python-can filters (kernel filters on socketcan) for 11-bit ``ids``."""
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(set(ids))]
@@ -128,16 +141,20 @@ class FrameIO:
     """Frames in and out of one python-can bus, with counters; never raises from send/recv.
 
     ``stats`` counts ``tx``, ``tx_error``, ``rx``, ``rx_error_frames`` and ``rx_fault`` (the backend
-    failed during receive); ``last_error`` keeps the last backend error text. With ``time_source``
-    (the loop's clock) every received frame is re-stamped with that clock's time at receipt, so the
-    controller and the rig compare times on one clock.
+    failed during receive); ``last_error`` keeps the last backend error text. Received frames are
+    stamped on the loop's clock: with ``bus_time_offset`` (wall time minus loop-clock time, for a real
+    clock) the backend's own receive stamp is moved onto the loop clock, so a frame's age is real
+    (socketcan stamps in the kernel at arrival); otherwise, with ``time_source`` (a simulated clock),
+    the frame is stamped with that clock's time when it is read.
     """
 
-    def __init__(self, bus: can.BusABC, *, time_source: Any = None, listener: can.Listener | None = None) -> None:
+    def __init__(self, bus: can.BusABC, *, time_source: Any = None, listener: can.Listener | None = None,
+                 bus_time_offset: float | None = None) -> None:
         self.bus = bus
         self.stats: Counter[str] = Counter()
         self.last_error: str | None = None
         self._time_source = time_source
+        self._bus_time_offset = bus_time_offset
         self.listener = listener  # e.g. a can.Logger: sees every frame sent and received here
 
     def send(self, arbitration_id: int, data: bytes) -> bool:
@@ -169,7 +186,9 @@ class FrameIO:
         self.stats["rx"] += 1
         if msg.is_error_frame:
             self.stats["rx_error_frames"] += 1
-        if self._time_source is not None:
+        if self._bus_time_offset is not None:
+            msg.timestamp -= self._bus_time_offset
+        elif self._time_source is not None:
             msg.timestamp = self._time_source()
         if self.listener is not None:
             self.listener.on_message_received(msg)

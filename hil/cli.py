@@ -158,7 +158,9 @@ def cmd_design(args: argparse.Namespace) -> int:
     print("closed-loop poles (discrete):   " + ", ".join(f"{re:.5f}{im:+.5f}j" for re, im in rep["poles_discrete"]))
     print("Kalman gain (measurement update, columns theta, x) =\n" + _fmt_matrix(d.K_f))
     for name, tf in tfs.items():
-        print(f"{name}: num {['%.5g' % c for c in tf['num']]}  den {['%.5g' % c for c in tf['den']]}")
+        num = ", ".join(f"{c:.5g}" for c in tf["num"])
+        den = ", ".join(f"{c:.5g}" for c in tf["den"])
+        print(f"{name}: num [{num}]  den [{den}]")
     return EXIT_OK
 
 
@@ -182,7 +184,8 @@ def _print_summary(summary: dict[str, Any], as_json: bool) -> None:
     if c:
         print(f"{'compute_us':22s} p50 {c['p50']:.1f}  p99 {c['p99']:.1f}  max {c['max']:.1f}")
     if summary.get("estimate_rms_error"):
-        print(f"{'estimate_rms_error':22s} " + "  ".join(f"{k} {v:.3g}" for k, v in summary["estimate_rms_error"].items()))
+        errs = "  ".join(f"{k} {v:.3g}" for k, v in summary["estimate_rms_error"].items())
+        print(f"{'estimate_rms_error':22s} {errs}")
 
 
 def cmd_sim(args: argparse.Namespace) -> int:

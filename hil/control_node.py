@@ -55,7 +55,8 @@ class ControlNode:
             self._next_heartbeat = t + self.heartbeat_period
         if self.record:
             est = ctl.estimator.state
-            age = t - r.sample_time if r.sample_time is not None else float("nan")
+            # age at use: from the frame's receive stamp to the end of read, on the loop's clock
+            age = t + (c1 - c0) - r.sample_time if r.sample_time is not None else float("nan")
             self.telemetry.append((
                 t, int(ctl.mode), r.theta if r.sample else float("nan"), r.x if r.sample else float("nan"),
                 est[0], est[1], est[2], est[3], cmd.voltage, float(cmd.enable),

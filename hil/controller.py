@@ -4,7 +4,7 @@
 what it must write. States:
 
     IDLE       bus up, no encoder data yet: 0 V, disabled
-    ARMED      data fresh, waiting for |theta| < catch angle and |x| < x_max: 0 V, disabled
+    ARMED      data fresh, waiting for |theta| < catch angle and |x| < x_max for catch_dwell: 0 V, disabled
     BALANCING  u = -K x_hat, clamped to the driver limit, enabled
     STOPPED    asked to stop (end of run, SIGINT/SIGTERM): 0 V, disabled
     FAULT      a limit, stale data, a driver fault, bus errors or a foreign command: 0 V, disabled
@@ -57,6 +57,7 @@ class Supervision:
     v_limit: float
     max_bus_errors: int = 10
     stale_cycles: int = 5
+    catch_dwell: float = 0.02
 
     @classmethod
     def from_params(cls, p: RigParams) -> Supervision:
@@ -71,7 +72,8 @@ class Controller:
 
     def __init__(self, design: Design, supervision: Supervision, *, auto_arm: bool = True) -> None:
         if design.model.input != "voltage":
-            raise ValueError(f"the controller drives a motor: it needs a voltage-input design, not {design.model.input}")
+            raise ValueError(f"the controller drives a motor: it needs a voltage-input design, not "
+                             f"{design.model.input}")
         self.design = design
         self.sup = supervision
         self.K = np.asarray(design.K_d, dtype=float).ravel()
@@ -86,6 +88,7 @@ class Controller:
         self.bus_errors = 0
         self.last_sample_ref = 0
         self.cycles_without_sample = 0
+        self.in_catch_since: float | None = None
 
     # -- transitions -----------------------------------------------------------------------------
     def arm(self) -> None:
@@ -131,7 +134,15 @@ class Controller:
             return
         theta, _, x, _ = self.estimator.state
         if self.mode == Mode.ARMED:
-            if abs(theta) < self.sup.catch_angle and abs(x) < self.sup.x_max:
+            # Outside the catch region the linear filter means nothing: restart it from each sample.
+            # Inside, let it run catch_dwell seconds (velocities converge) before taking over.
+            if r.sample is not None and (abs(r.theta) >= self.sup.catch_angle or abs(r.x) >= self.sup.x_max):
+                self.estimator.reset(r.theta, r.x)
+                self.in_catch_since = None
+            elif r.sample is not None and self.in_catch_since is None:
+                self.in_catch_since = t
+            if self.in_catch_since is not None and t - self.in_catch_since >= self.sup.catch_dwell - 1e-9 \
+                    and abs(theta) < self.sup.catch_angle and abs(x) < self.sup.x_max:
                 self.mode = Mode.BALANCING
                 self.balance_start = t
             return

@@ -5,10 +5,11 @@ the prediction), then ``predict(u)`` with the command actually sent. The normali
 squared (NIS) of each update is kept, so a stuck or glitching encoder shows up as innovations the
 filter did not expect.
 
-By default the filter runs in filterpy's steady-state form (``update_steadystate`` /
-``predict_steadystate``) with the gain the design's Riccati solution gives: the model is time-invariant,
-so the covariance converges to that solution anyway, and the cycle costs a fifth of the full
-covariance update. ``steady=False`` propagates the covariance every cycle.
+After a (re)start from a measurement the filter runs filterpy's full covariance update for
+``transient`` samples, so the velocities it cannot measure converge fast from a large initial
+uncertainty; then it switches to filterpy's steady-state form (``update_steadystate`` /
+``predict_steadystate``) with the gain of the design's Riccati solution, where the covariance has
+converged anyway, at a fifth of the cost per cycle. ``steady=False`` never switches.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from hil.design import Design
 class StateEstimator:
     """Kalman filter over x = [theta, theta_dot, x, x_dot] from z = [theta, x]."""
 
-    def __init__(self, design: Design, *, steady: bool = True) -> None:
+    def __init__(self, design: Design, *, steady: bool = True, transient: int = 100) -> None:
         kf = KalmanFilter(dim_x=4, dim_z=2, dim_u=1)
         kf.F = design.Ad.copy()
         kf.B = design.Bd.copy()
@@ -32,10 +33,14 @@ class StateEstimator:
         kf.K = design.K_f.copy()
         kf.P = design.P.copy()
         self.kf = kf
-        self.steady = steady
+        self.steady_allowed = steady
         C, P, R = design.model.C, design.P, design.Rn
         self._S_inv = np.linalg.inv(C @ P @ C.T + R).tolist()  # steady innovation covariance, inverted
-        self._P0 = design.P.copy() + np.diag([1e-4, 1e-2, 1e-6, 1e-4])
+        # initial uncertainty: the measured states to their noise, the velocities to 1 rad/s and 0.5 m/s
+        self._P0 = np.diag([design.Rn[0, 0], 1.0, design.Rn[1, 1], 0.25])
+        self._P_ss = design.P.copy()
+        self.transient = transient
+        self._full_left = 0
         self.initialised = False
         self.state: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # the present estimate
         self.nis = 0.0
@@ -47,7 +52,8 @@ class StateEstimator:
     def reset(self, theta: float, x: float) -> None:
         """Start from a measurement with zero velocities."""
         self.kf.x = np.array([[theta], [0.0], [x], [0.0]])
-        self.kf.P = self._P0.copy() if not self.steady else self.kf.P
+        self.kf.P = self._P0.copy()
+        self._full_left = self.transient
         self.initialised = True
         self.nis = 0.0
         self._snapshot()
@@ -65,6 +71,7 @@ class StateEstimator:
         else:
             self.kf.update(self._z)
             y, S_inv = self.kf.y, np.linalg.inv(self.kf.S).tolist()
+            self._full_left -= 1
         y0, y1 = y.ravel().tolist()
         self.nis = S_inv[0][0] * y0 * y0 + 2.0 * S_inv[0][1] * y0 * y1 + S_inv[1][1] * y1 * y1
         self.updates += 1
@@ -80,10 +87,18 @@ class StateEstimator:
             return
         self._u[0, 0] = u
         if self.steady:
+            if self._full_left == 0:  # just converged: hand over to the steady gain
+                self.kf.P = self._P_ss.copy()
+                self._full_left = -1
             self.kf.predict_steadystate(u=self._u)
         else:
             self.kf.predict(u=self._u)
         self._snapshot()
+
+    @property
+    def steady(self) -> bool:
+        """True once the filter runs on the fixed steady-state gain."""
+        return self.steady_allowed and self._full_left <= 0
 
     def _snapshot(self) -> None:
         x = self.kf.x.ravel().tolist()

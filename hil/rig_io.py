@@ -27,12 +27,12 @@ from hil.protocol import (
 
 
 def wrap_angle(theta: float) -> float:
-    """theta [rad] wrapped into (-pi, pi]."""
+    """theta [rad] wrapped into [-pi, pi)."""
     return theta - 2.0 * math.pi * math.floor((theta + math.pi) / (2.0 * math.pi))
 
 
 def calibrate(enc: Encoders, sample: EncoderSample) -> tuple[float, float]:
-    """(theta [rad] wrapped to (-pi, pi], x [m]) from raw counts, by the rig's calibration.
+    """(theta [rad] wrapped to [-pi, pi), x [m]) from raw counts, by the rig's calibration.
 
     A count n means the shaft is somewhere in [n, n + 1) counts: the centre, n + 1/2, is the unbiased
     reading (taking n itself biases every reading by half a count, which an LQR turns into a standing

@@ -10,7 +10,7 @@ from typing import Any
 
 import can
 
-from hil.bus import FrameIO, bus_from_args, id_filters
+from hil.bus import FrameIO, bus_from_args, id_filters, wall_offset
 from hil.control_node import ControlNode
 from hil.controller import Controller, Mode, Supervision
 from hil.design import Design
@@ -64,7 +64,7 @@ def run_controller(p: RigParams, design: Design, args: argparse.Namespace, *,
     clock = RealClock()
     bus = bus_from_args(args, can_filters=controller_filters())
     logger = can.Logger(args.trace) if getattr(args, "trace", None) else None
-    io = FrameIO(bus, time_source=clock.now, listener=logger)
+    io = FrameIO(bus, time_source=clock.now, listener=logger, bus_time_offset=wall_offset(clock.now))
     node = ControlNode(RigInterface(io, codec, p.encoders), Controller(design, Supervision.from_params(p)))
     period = design.dt
     wall0 = time.perf_counter()

@@ -24,7 +24,7 @@ import can
 import numpy as np
 
 from firmware_sim.rig import Rig, run_realtime
-from hil.bus import FrameIO, open_bus
+from hil.bus import FrameIO, open_bus, wall_offset
 from hil.control_node import ControlNode
 from hil.controller import Controller, Mode, Supervision
 from hil.design import Design
@@ -51,6 +51,7 @@ class SimConfig:
     trace: str | None = None
     spin: float = 0.0
     single_core: bool = True
+    inject: Callable[[int, float], list[can.Message]] | None = None  # lock-step: foreign frames per cycle
 
 
 @dataclass
@@ -70,7 +71,8 @@ def _trace_writer(path: str | None, channel: str) -> tuple[Any, Any]:
     return tap, can.Logger(path)
 
 
-def run_sim(p: RigParams, design: Design, cfg: SimConfig, *, should_stop: Callable[[], bool] | None = None) -> SimResult:
+def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
+            should_stop: Callable[[], bool] | None = None) -> SimResult:
     """Run rig + controller for ``cfg.duration`` seconds; returns telemetry, counters and a summary."""
     codec = default_codec()
     channel = f"hil-sim-{uuid.uuid4().hex[:12]}"
@@ -78,8 +80,10 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *, should_stop: Callab
     ctl_bus = open_bus("virtual", channel, ignore_config=True)
     rig_bus = open_bus("virtual", channel, ignore_config=True)
     tap, logger = _trace_writer(cfg.trace, channel)
-    ctl_io = FrameIO(ctl_bus, time_source=clock.now)
-    rig_io = FrameIO(rig_bus, time_source=clock.now)
+    foreign = open_bus("virtual", channel, ignore_config=True) if cfg.inject is not None else None
+    offset = None if cfg.lockstep else wall_offset(clock.now)
+    ctl_io = FrameIO(ctl_bus, time_source=clock.now, bus_time_offset=offset)
+    rig_io = FrameIO(rig_bus, time_source=clock.now, bus_time_offset=offset)
     t0 = clock.now()
     rig = Rig(p, rig_io, codec=codec, theta0=cfg.theta0, x0=cfg.x0, disturbance_std=cfg.disturbance,
               seed=cfg.seed, t0=t0)
@@ -97,6 +101,10 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *, should_stop: Callab
                 while (due := rig.next_due()) <= t + 1e-12:
                     rig.tick(due)
                 rig.advance_to(t)
+                if foreign is not None:
+                    for msg in cfg.inject(k, t):
+                        foreign.send(msg)
+                    rig.poll(t)
                 node.cycle(t, period)
                 rig.poll(t)  # the command acts from now
                 truth.append(rig.plant.s.mech)
@@ -146,7 +154,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *, should_stop: Callab
                     m.timestamp = clock.now()
                     logger.on_message_received(m)
             logger.stop()
-        for b in (ctl_bus, rig_bus, tap):
+        for b in (ctl_bus, rig_bus, tap, foreign):
             if b is not None:
                 b.shutdown()
     wall = time.perf_counter() - wall0

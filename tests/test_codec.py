@@ -1,0 +1,128 @@
+"""The CAN codec: lossless within resolution, refuses out-of-range values, drops bad frames with a reason."""
+
+from __future__ import annotations
+
+import cantools
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from hil.errors import ProtocolError
+from hil.protocol import (
+    DriverStatus,
+    EncoderSample,
+    Heartbeat,
+    MotorCommand,
+    NodeState,
+    crc8_sae_j1850,
+    default_codec,
+)
+
+codec = default_codec()
+i24 = st.integers(-(2**23), 2**23 - 1)
+volts = st.floats(-30.0, 30.0, allow_nan=False)
+amps = st.floats(-30.0, 30.0, allow_nan=False)
+
+encoder_samples = st.builds(EncoderSample, i24, i24, st.integers(0, 255))
+commands = st.builds(MotorCommand, volts, st.booleans(), st.integers(0, 15), st.integers(0, 255))
+statuses = st.builds(DriverStatus, volts, amps, st.booleans(), st.booleans(), st.booleans(), st.booleans(),
+                     st.booleans(), st.booleans(), st.integers(0, 15), st.integers(0, 255))
+heartbeats = st.builds(Heartbeat, st.sampled_from(["hil", "encoder", "driver"]), st.sampled_from(list(NodeState)),
+                       st.integers(0, 255))
+
+
+def test_crc_is_crc8_sae_j1850():
+    assert crc8_sae_j1850(b"123456789") == 0x4B  # the catalogue check value
+
+
+def test_golden_frames():
+    assert codec.encode(EncoderSample(12345, -300, 7)) == (0x110, bytes.fromhex("393000d4feff07cb"))
+    assert codec.encode(MotorCommand(-3.21, True, 5, 200)) == (0x101, bytes.fromhex("76f351c8000000d6"))
+    assert codec.encode(Heartbeat("driver", NodeState.ACTIVE, 9)) == (0x711, bytes.fromhex("0309"))
+
+
+@given(encoder_samples)
+def test_encoder_samples_round_trip_exactly(rec):
+    assert codec.decode(*codec.encode(rec)) == rec
+
+
+@given(commands)
+def test_commands_round_trip_within_a_millivolt(rec):
+    out = codec.decode(*codec.encode(rec))
+    assert abs(out.voltage - rec.voltage) <= 0.0005 + 1e-12
+    assert (out.enable, out.counter, out.sample_ref) == (rec.enable, rec.counter, rec.sample_ref)
+
+
+@given(statuses)
+def test_statuses_round_trip_within_resolution(rec):
+    out = codec.decode(*codec.encode(rec))
+    assert abs(out.applied_voltage - rec.applied_voltage) <= 0.0005 + 1e-12
+    assert abs(out.current - rec.current) <= 0.0005 + 1e-12
+    assert out.counter == rec.counter and out.rejected_count == rec.rejected_count
+    assert (out.enabled, out.fault_latched, out.end_stop_pos) == (rec.enabled, rec.fault_latched, rec.end_stop_pos)
+
+
+@given(heartbeats)
+def test_heartbeats_round_trip(rec):
+    assert codec.decode(*codec.encode(rec)) == rec
+
+
+@given(st.one_of(encoder_samples, commands, statuses, heartbeats))
+def test_compiled_layout_writes_the_same_bits_as_cantools(rec):
+    arb, data = codec.encode(rec)
+    msg = codec.db.get_message_by_frame_id(arb)
+    ref = msg.decode(data, decode_choices=False)
+    again = msg.encode(ref, strict=True)
+    assert again == data  # cantools re-encodes our bytes (CRC included) to the same bytes
+
+
+@given(st.floats(30.0005, 1e9) | st.floats(-1e9, -30.0005) | st.just(float("nan")) | st.just(float("inf")))
+def test_out_of_range_voltages_are_refused_not_wrapped(v):
+    with pytest.raises(ProtocolError) as err:
+        codec.encode(MotorCommand(v, True, 0, 0))
+    assert err.value.reason == "bad_value" and "MotorCommand.Voltage" in str(err.value)
+
+
+@pytest.mark.parametrize("rec", [EncoderSample(2**23, 0, 0), EncoderSample(0, 0, 256), MotorCommand(0.0, True, 16, 0)])
+def test_out_of_range_integers_are_refused(rec):
+    with pytest.raises(ProtocolError, match="outside"):
+        codec.encode(rec)
+
+
+@given(st.integers(0, 0x7FF), st.binary(min_size=0, max_size=8))
+def test_any_frame_decodes_or_fails_with_a_counted_reason(arb, data):
+    try:
+        codec.decode(arb, data)
+    except ProtocolError as err:
+        assert err.reason in {"unknown_id", "bad_length", "bad_crc", "bad_value"}
+
+
+@given(encoder_samples, st.integers(0, 63))
+def test_a_single_bit_flip_breaks_the_crc(rec, bit):
+    arb, data = codec.encode(rec)
+    flipped = bytearray(data)
+    flipped[bit // 8] ^= 1 << (bit % 8)
+    with pytest.raises(ProtocolError) as err:
+        codec.decode(arb, bytes(flipped))
+    assert err.value.reason == "bad_crc"
+
+
+def test_wrong_length_and_unknown_id_reasons():
+    arb, data = codec.encode(MotorCommand(1.0, True, 1, 0))
+    with pytest.raises(ProtocolError) as err:
+        codec.decode(arb, data[:7])
+    assert err.value.reason == "bad_length"
+    with pytest.raises(ProtocolError) as err:
+        codec.decode(0x7FF, data)
+    assert err.value.reason == "unknown_id"
+
+
+def test_the_dbc_documents_ids_periods_and_units():
+    db = cantools.database.load_file("hil/protocol/pendulum.dbc")
+    names = {m.name for m in db.messages}
+    assert {"EncoderSample", "MotorCommand", "DriverStatus", "HeartbeatHil", "HeartbeatEncoder",
+            "HeartbeatDriver"} <= names
+    for m in db.messages:
+        assert m.comment and m.cycle_time, m.name
+    assert db.get_message_by_name("MotorCommand").get_signal_by_name("Voltage").unit == "V"
+    assert codec.period("EncoderSample") == 0.001 and codec.period("DriverStatus") == 0.01

@@ -1,0 +1,80 @@
+"""LQR and Kalman design: analytic cases, the seed's design, and refusal of designs that must not run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hil import design, model, params
+from hil.errors import DesignError
+
+SEED001_PRINTED_K = [-82.4246, -10.7034, -10.0000, -11.8512]
+
+
+def test_scalar_integrator_lqr_is_sqrt_q_over_r():
+    # x' = u, cost q x^2 + r u^2: Riccati S = sqrt(q r), K = S / r = sqrt(q / r)
+    for q, r in [(1.0, 1.0), (4.0, 0.25), (250.0, 0.1)]:
+        K = design.lqr_continuous(np.zeros((1, 1)), np.ones((1, 1)), np.array([[q]]), np.array([[r]]))
+        assert K[0, 0] == pytest.approx(np.sqrt(q / r))
+
+
+def test_seed_001_lqr_gain_from_its_own_matrices():
+    p = params.override(params.load("seed-001"), ["cartpole.b=0"])
+    d = design.make_design(p, kind="force", rate=1000)
+    K = d.K_c.ravel()
+    # the cart-position gain is -sqrt(Q33 / R) exactly (a double integrator's LQR) ...
+    assert K[2] == pytest.approx(-10.0, abs=1e-6)
+    # ... and lqr(A, B, Q, R) gives theta gain -84.36, where the note prints -82.42
+    assert pytest.approx([-84.3645, -10.6776, -10.0, -11.8896], abs=2e-3) == K
+    assert abs(K[0] - SEED001_PRINTED_K[0]) > 1.5
+    assert np.all(d.poles_c.real < 0)
+
+
+def test_discrete_gain_converges_to_the_continuous_one_as_the_rate_rises():
+    p = params.load("default")
+    gaps = [np.abs(design.make_design(p, rate=r).K_d - design.make_design(p, rate=r).K_c).max()
+            for r in (100.0, 1000.0, 10000.0)]
+    assert gaps[0] > gaps[1] > gaps[2]
+    assert gaps[2] < 0.01 * np.abs(design.make_design(p, rate=10000.0).K_c).max()
+
+
+def test_closed_loops_are_stable_and_the_filter_converges():
+    d = design.make_design(params.load("default"), rate=200)
+    assert np.all(np.abs(d.poles_d) < 1)
+    assert np.all(np.abs(d.estimator_poles) < 1)
+    # the steady Kalman gain is the filterpy-style update gain: x += K_f (z - C x)
+    assert d.K_f.shape == (4, 2)
+    assert np.allclose(d.L_pred, d.Ad @ d.K_f, atol=1e-9)
+
+
+def test_controllability_and_observability_checks():
+    A = np.array([[0.0, 1.0], [0.0, 0.0]])
+    assert design.controllable(A, np.array([[0.0], [1.0]]))
+    assert not design.controllable(A, np.array([[1.0], [0.0]]))
+    assert design.observable(A, np.array([[1.0, 0.0]]))
+    assert not design.observable(A, np.array([[0.0, 1.0]]))
+
+
+def test_a_design_that_cannot_be_controlled_is_refused(monkeypatch):
+    stuck = model.LinearModel(A=np.diag([1.0, 0, 0, 0]), B=np.zeros((4, 1)), C=model.C_MEAS, D=np.zeros((2, 1)),
+                              input="voltage")
+    monkeypatch.setattr(design, "linear_model", lambda p, kind: stuck)
+    with pytest.raises(DesignError, match="not controllable"):
+        design.make_design(params.load("default"))
+
+
+def test_bad_weights_are_refused():
+    p = params.load("default")
+    with pytest.raises(DesignError):
+        design.make_design(p, q=(1.0, -1.0, 1.0, 0.0))
+    with pytest.raises(DesignError):
+        design.make_design(p, r=0.0)
+
+
+def test_report_is_plain_data_with_the_states_in_order():
+    import json
+
+    rep = design.design_report(design.make_design(params.load("seed-001"), kind="force"))
+    assert rep["states"] == ["theta", "theta_dot", "x", "x_dot"]
+    assert len(rep["K_discrete"]) == 4 and len(rep["kalman_gain"]) == 4
+    json.dumps(rep)

@@ -1,0 +1,90 @@
+"""The rig's CAN nodes and the controller's hardware interface count every frame and drop bad ones."""
+
+from __future__ import annotations
+
+import uuid
+
+import can
+import pytest
+
+from firmware_sim.driver import MotorDriver
+from firmware_sim.nodes import DriverNode, EncoderNode, Periodic
+from hil import params
+from hil.bus import FrameIO, open_bus
+from hil.protocol import EncoderSample, MotorCommand, default_codec
+from hil.rig_io import RigInterface
+
+codec = default_codec()
+
+
+@pytest.fixture
+def buses():
+    ch = f"test-{uuid.uuid4().hex}"
+    a, b = open_bus("virtual", ch, ignore_config=True), open_bus("virtual", ch, ignore_config=True)
+    yield FrameIO(a, time_source=lambda: 0.0), FrameIO(b, time_source=lambda: 0.0)
+    a.shutdown()
+    b.shutdown()
+
+
+def frame(arb: int, data: bytes, **kw) -> can.Message:
+    return can.Message(arbitration_id=arb, data=data, is_extended_id=kw.pop("is_extended_id", False), **kw)
+
+
+def test_periodic_schedules_on_absolute_times_and_skips_missed_periods():
+    p = Periodic(0.01, start=0.0)
+    assert p.due(0.0) and not p.due(0.005) and p.due(0.0101)
+    assert p.due(0.2) and p.next == pytest.approx(0.21)
+
+
+def test_driver_node_counts_every_kind_of_bad_frame():
+    node = DriverNode(FrameIO(can.Bus(interface="virtual", channel=uuid.uuid4().hex, ignore_config=True)),
+                      codec, MotorDriver(params.Driver()))
+    cmd_id, good = codec.encode(MotorCommand(1.0, False, 0))
+    bad_crc = bytes([good[0] ^ 0xFF]) + good[1:]
+    cases = [
+        (frame(0x555, b"\x00"), "unknown_id"),
+        (frame(cmd_id, good[:5]), "bad_length"),
+        (frame(cmd_id, bad_crc), "bad_crc"),
+        (frame(cmd_id, good), "ok"),
+        (frame(cmd_id, good), "bad_counter_repeat"),
+        (frame(*codec.encode(EncoderSample(1, 2, 3))), "ignored"),
+        (frame(cmd_id, good, is_extended_id=True), "extended"),
+        (frame(0, b"", is_error_frame=True), "error_frame"),
+        (frame(cmd_id, b"", is_remote_frame=True), "remote"),
+    ]
+    for msg, expected in cases:
+        assert node.on_frame(msg, 0.0) == expected
+    assert sum(node.stats.values()) == len(cases)
+    assert node.driver.rejected == 3  # bad length, bad CRC, repeat on the command ID
+    node.io.shutdown()
+
+
+def test_controller_side_counts_drops_and_keeps_the_newest_sample(buses):
+    ctl, rig = buses
+    ri = RigInterface(ctl, codec, params.load("default").encoders)
+    for c in (5, 6, 7):
+        rig.send(*codec.encode(EncoderSample(100 * c, 10 * c, c)))
+    rig.send(*codec.encode(EncoderSample(0, 0, 6)))  # a stale (backwards) counter
+    rig.send(0x7AB, b"\x01\x02")
+    arb, data = codec.encode(EncoderSample(1, 1, 8))
+    rig.send(arb, data[:7])
+    rig.send(*codec.encode(MotorCommand(1.0, True, 3)))  # someone else on our command ID
+    r = ri.read(0.0)
+    assert r.sample == EncoderSample(700, 70, 7) and r.samples_new == 3
+    assert r.foreign_commands == 1
+    assert ri.rx == {"EncoderSample": 3, "stale_sample": 1, "unknown_id": 1, "bad_length": 1, "foreign_command": 1}
+
+
+def test_encoder_node_sends_at_its_rate_with_a_rolling_counter(buses):
+    ctl, rig = buses
+    node = EncoderNode(rig, codec, params.load("default").encoders)
+    for k in range(300):
+        node.tick(k * 0.001, 0.01, 0.02)
+    counters = []
+    while (m := ctl.recv(0)) is not None:
+        rec = codec.decode(m.arbitration_id, bytes(m.data))
+        if isinstance(rec, EncoderSample):
+            counters.append(rec.counter)
+    assert len(counters) == 300
+    assert counters[:3] == [0, 1, 2] and counters[256] == 0
+    assert node.sent["HeartbeatEncoder"] == 3

@@ -1,0 +1,79 @@
+"""Parameter sets: presets, derived drive figures, TOML loading and its errors."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from hil import params
+from hil.errors import ParamsError
+
+
+def test_presets_carry_the_seed_figures():
+    s1 = params.load("seed-001").cartpole
+    assert (s1.M, s1.m, s1.b, s1.l, s1.J, s1.g) == (1.42, 0.12, 0.1, 0.188, 0.0014, 9.8)
+    s0 = params.load("seed-000").cartpole
+    assert (s0.M, s0.m, s0.l, s0.g, s0.b) == (2.0, 1.0, 0.5, 10.0, 0.0)
+    assert pytest.approx(1.0 * 1.0**2 / 12) == s0.J  # uniform rod of length 2l = 1 m about its centre
+
+
+def test_drive_figures_follow_from_the_motor_constants():
+    d = params.Drive()
+    # facts.md: 1.72 N/V, back-EMF damping 7.72 N s/m, reflected rotor mass 0.133 kg
+    assert d.force_per_volt == pytest.approx(1.72, abs=0.01)
+    assert d.back_emf_damping == pytest.approx(7.72, abs=0.01)
+    assert d.reflected_mass == pytest.approx(0.133, abs=0.001)
+
+
+def test_toml_file_overrides_a_base_preset(tmp_path):
+    f = tmp_path / "rig.toml"
+    f.write_text('base = "seed-001"\nname = "lab3"\n[cartpole]\nb = 0.25\n[control]\nq = [100, 0, 5, 0]\n')
+    p = params.load(f)
+    assert p.name == "lab3"
+    assert p.cartpole.b == 0.25 and p.cartpole.M == 1.42
+    assert p.control.q == (100.0, 0.0, 5.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    ("text", "names"),
+    [
+        ("[cartpole]\nM = -1\n", "cartpole.M"),
+        ("[cartpole]\nmass = 1\n", "cartpole.mass"),
+        ("[motor]\nR = 1\n", "[motor]"),
+        ('[cartpole]\nM = "heavy"\n', "cartpole.M"),
+        ("[limits]\nx_max = 0.5\n", "limits.x_max"),
+        ("[control]\nq = [1, 2]\n", "control.q"),
+        ('[control]\ninput = "torque"\n', "control.input"),
+        ("[encoders]\ncart_sign = 2\n", "encoders.cart_sign"),
+        ("cartpole = 3\n", "[cartpole]"),
+        ("[cartpole\n", "not valid TOML"),
+    ],
+)
+def test_bad_files_give_an_error_naming_the_key(tmp_path, text, names):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(ParamsError, match=names.replace("[", r"\[").replace("]", r"\]").replace(".", r"\.")):
+        params.load(f)
+
+
+def test_unknown_preset_or_missing_file_is_a_clear_error():
+    with pytest.raises(ParamsError, match="neither a preset"):
+        params.load("no-such-rig")
+
+
+def test_overrides_take_toml_values_and_check_them():
+    p = params.override(params.load("seed-001"), ["cartpole.b=0", "control.input=force"])
+    assert p.cartpole.b == 0.0 and p.control.input == "force"
+    with pytest.raises(ParamsError, match=r"cartpole\.M"):
+        params.override(p, ["cartpole.M=0"])
+    with pytest.raises(ParamsError, match=r"section\.key=value"):
+        params.override(p, ["b=1"])
+
+
+def test_non_finite_values_are_refused(tmp_path):
+    f = tmp_path / "nan.toml"
+    f.write_text("[cartpole]\nM = nan\n")
+    with pytest.raises(ParamsError, match="finite"):
+        params.load(f)
+    assert math.isfinite(params.load("default").cartpole.M)
