@@ -16,9 +16,9 @@ from collections.abc import Sequence
 from firmware_sim.rig import Rig, run_realtime
 from hil import params as params_mod
 from hil.bus import FrameIO, add_bus_arguments, bus_from_args, id_filters
-from hil.cli import _finite, _Parser, _positive
+from hil.cli import _finite, _Parser, _positive, add_fault_arguments, faults_from_args
 from hil.errors import HilError
-from hil.loop import RealClock
+from hil.loop import RealClock, Tuning, TuningError, tuned
 from hil.protocol import default_codec
 
 
@@ -35,6 +35,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (disturbances)")
     p.add_argument("--disturbance", type=_finite, default=0.0, help="random force on the cart, std [N]")
     p.add_argument("--json", action="store_true", help="print the final counters as JSON")
+    add_fault_arguments(p)
+    t = p.add_argument_group("timing (hil bench)")
+    t.add_argument("--frame-log", metavar="FILE.csv", default=None,
+                   help="write every frame sent and received with its time (CLOCK_MONOTONIC) at exit")
+    t.add_argument("--timer-slack-ns", type=int, default=None, help="timer slack of the rig's loop [ns]")
+    t.add_argument("--fifo", type=int, default=None, metavar="PRIO", help="run the rig's loop SCHED_FIFO")
+    t.add_argument("--cpu", default=None, metavar="N[,M]", help="pin the rig to these CPUs")
     return p
 
 
@@ -54,25 +61,38 @@ def main(argv: Sequence[str] | None = None) -> int:
         p = params_mod.load(args.params)
         if args.overrides:
             p = params_mod.override(p, args.overrides)
+        faults = faults_from_args(args)
         bus = bus_from_args(args, can_filters=rig_filters())
     except HilError as err:
         print(f"firmware-sim: error: {err}", file=sys.stderr)
         return 2
     clock = RealClock()
-    io = FrameIO(bus, time_source=clock.now)
+    recorder = None
+    if args.frame_log:
+        from hil.bench_frames import FrameRecorder
+
+        recorder = FrameRecorder()
+    io = FrameIO(bus, time_source=clock.now, listener=recorder)
     try:
         rig = Rig(p, io, theta0=args.theta0, x0=args.x0, disturbance_std=args.disturbance, seed=args.seed,
-                  t0=clock.now())
+                  t0=clock.now(), faults=faults)
     except ValueError as err:
         io.shutdown()
         print(f"firmware-sim: error: {err}", file=sys.stderr)
         return 2
     until = clock.now() + args.duration if args.duration else None
     wall0 = time.perf_counter()
+    cpus = tuple(int(c) for c in args.cpu.split(",")) if args.cpu else None
     try:
-        run_realtime(rig, clock, until=until, should_stop=lambda: bool(stop))
+        with tuned(Tuning(timer_slack_ns=args.timer_slack_ns, fifo_priority=args.fifo, cpus=cpus)):
+            run_realtime(rig, clock, until=until, should_stop=lambda: bool(stop))
+    except TuningError as err:
+        print(f"firmware-sim: error: {err}", file=sys.stderr)
+        return 2
     finally:
         io.shutdown()
+        if recorder is not None:
+            recorder.save(args.frame_log)
     s = rig.plant.s
     out = {"seconds": time.perf_counter() - wall0, "stopped_by": stop[0] if stop else "duration", **rig.stats(),
            "final": {"theta_rad": s.theta, "x_m": s.x, "at_end_stop": s.at_stop}}

@@ -3,7 +3,8 @@
 Each node works on a :class:`hil.bus.FrameIO` and the shared :class:`hil.protocol.Codec`; times are
 seconds on the rig's clock, passed in. Every received frame is counted under exactly one key of
 ``stats``: ``ok``, ``ignored`` (a valid frame of another node), ``unknown_id``, ``bad_length``,
-``bad_crc``, ``bad_value``, ``bad_counter_repeat``, ``bad_counter_jump``, ``error_frame``, ``remote``,
+``bad_crc``, ``bad_value``, ``bad_counter_repeat``, ``bad_counter_late``, ``bad_counter_jump``, ``error_frame``,
+``remote``,
 ``extended``.
 """
 

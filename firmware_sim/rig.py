@@ -15,6 +15,7 @@ from typing import Any
 import can
 
 from firmware_sim.driver import MotorDriver
+from firmware_sim.faults import Fault, FaultyIO
 from firmware_sim.nodes import DriverNode, EncoderNode
 from firmware_sim.plant import Plant
 from hil.bus import FrameIO
@@ -36,15 +37,20 @@ class Rig:
         disturbance_std: float = 0.0,
         seed: int = 0,
         t0: float = 0.0,
+        faults: list[Fault] | None = None,
     ) -> None:
         self.p = p
-        self.io = io
         self.codec = codec or default_codec()
+        self.faults = FaultyIO(io, faults, now=lambda: self.plant.s.t, seed=seed, codec=self.codec,
+                               encoder_period=1.0 / p.encoders.rate) if faults else None
+        self.io = self.faults or io
         self.plant = Plant(p, theta0=theta0, x0=x0)
         self.plant.s.t = t0
         self.driver = MotorDriver(p.driver)
-        self.encoder_node = EncoderNode(io, self.codec, p.encoders)
-        self.driver_node = DriverNode(io, self.codec, self.driver)
+        self.encoder_node = EncoderNode(self.io, self.codec, p.encoders)
+        self.driver_node = DriverNode(self.io, self.codec, self.driver)
+        if self.faults is not None:
+            self.faults.attach(self)
         for periodic in (self.encoder_node.sample_due, self.encoder_node.heartbeat_due,
                          self.driver_node.status_due, self.driver_node.heartbeat_due):
             periodic.next = t0
@@ -73,6 +79,8 @@ class Rig:
         s = self.plant.s
         self.driver_node.tick(now, s.current, s.at_stop)
         if self.encoder_node.tick(now, s.x, s.theta):
+            if self.faults is not None:
+                self.faults.on_period()
             if self.disturbance_std > 0:
                 self._disturbance = self._rng.gauss(0.0, self.disturbance_std)
             if self.on_sample is not None:
@@ -106,6 +114,7 @@ class Rig:
             "end_stop_impacts": self.plant.s.impacts,
             "host_stalls": {"count": len(self.stalls), "max_s": max(self.stalls, default=0.0)},
             "io": dict(self.io.stats),
+            "faults_injected": dict(self.faults.injected) if self.faults is not None else {},
         }
 
 

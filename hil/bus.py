@@ -173,6 +173,17 @@ class FrameIO:
             self.listener.on_message_received(msg)
         return True
 
+    def send_message(self, msg: can.Message) -> bool:
+        """Send any python-can message as it is (error frames, remote frames: for fault injection)."""
+        try:
+            self.bus.send(msg, timeout=0.001)
+        except (can.CanError, OSError, ValueError) as err:
+            self.stats["tx_error"] += 1
+            self.last_error = f"send: {err}"
+            return False
+        self.stats["tx"] += 1
+        return True
+
     def recv(self, timeout: float = 0.0) -> can.Message | None:
         """The next received frame, or None after ``timeout`` [s] (0: poll)."""
         try:

@@ -74,6 +74,25 @@ def _add_design_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--r", type=_positive, default=None, help="R (default 0.1)")
 
 
+def add_fault_arguments(p: argparse.ArgumentParser) -> None:
+    """``--fault NAME[:k=v,...]`` (repeatable) and ``--faults FILE.toml``."""
+    from firmware_sim.faults import FAULTS
+
+    p.add_argument("--fault", dest="fault_specs", action="append", default=[], metavar="NAME[:key=value,...]",
+                   help=f"inject a fault in the simulated rig (repeatable): {', '.join(FAULTS)}")
+    p.add_argument("--faults", dest="fault_file", metavar="FILE.toml", help="a fault scenario ([[fault]] tables)")
+
+
+def faults_from_args(args: argparse.Namespace) -> list:
+    """The faults given by :func:`add_fault_arguments` options."""
+    from firmware_sim.faults import load_faults, parse_fault
+
+    faults = [parse_fault(s) for s in args.fault_specs]
+    if args.fault_file:
+        faults += load_faults(args.fault_file)
+    return faults
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``hil`` argument parser."""
     from hil.bus import add_bus_arguments
@@ -100,6 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", metavar="FILE.png", help="plot theta, x, V and the estimate against the truth")
     s.add_argument("--trace", metavar="FILE", help="CAN trace (python-can logger; suffix .log/.asc/.blf)")
     s.add_argument("--telemetry", metavar="FILE.csv", help="per-cycle telemetry file")
+    add_fault_arguments(s)
 
     r = sub.add_parser("run", help="run the controller against a rig on a CAN bus")
     _add_params_args(r)
@@ -110,6 +130,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--trace", metavar="FILE", help="CAN trace (python-can logger; suffix .log/.asc/.blf)")
     r.add_argument("--telemetry", metavar="FILE.csv", help="per-cycle telemetry file")
     r.add_argument("--plot", metavar="FILE.png", help="plot the run")
+
+    fa = sub.add_parser("faults", help="run every fault scenario in lock-step and print the outcome table")
+    _add_params_args(fa)
+    fa.add_argument("--seed", type=int, default=1, help="random seed of the faults")
+    fa.add_argument("--json", action="store_true", help="machine-readable rows")
+
+    from hil.bench import add_bench_parser
+
+    add_bench_parser(sub)
 
     pl = sub.add_parser("plot", help="plot a telemetry file")
     pl.add_argument("telemetry", help="telemetry CSV written by --telemetry")
@@ -198,7 +227,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     stop_reason: list[str] = []
     _install_stop_signals(stop_reason.append)
     cfg = SimConfig(duration=args.duration, theta0=args.theta0, x0=args.x0, rate=rate, lockstep=args.lockstep,
-                    seed=args.seed, disturbance=args.disturbance, trace=args.trace)
+                    seed=args.seed, disturbance=args.disturbance, trace=args.trace, faults=faults_from_args(args))
     result = run_sim(p, d, cfg, should_stop=lambda: bool(stop_reason))
     if stop_reason:
         result.summary["interrupted_by"] = stop_reason[0]
@@ -250,7 +279,26 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-COMMANDS = {"design": cmd_design, "sim": cmd_sim, "run": cmd_run, "plot": cmd_plot}
+def cmd_faults(args: argparse.Namespace) -> int:
+    """``hil faults``: exit 0 when every scenario ended as a safe rig must, 1 otherwise."""
+    from hil.design import make_design
+    from hil.fault_table import markdown, run_all
+
+    p = _load_params(args)
+    rows = run_all(p, make_design(p, kind="voltage"), seed=args.seed)
+    print(json.dumps(rows, indent=2, default=str) if args.json else markdown(rows))
+    return EXIT_OK if all(r["ok"] and r["records_complete"] for r in rows) else EXIT_NOT_BALANCED
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """``hil bench`` (see :mod:`hil.bench`)."""
+    from hil.bench import cmd_bench as run_bench
+
+    return run_bench(args)
+
+
+COMMANDS = {"design": cmd_design, "sim": cmd_sim, "run": cmd_run, "plot": cmd_plot, "faults": cmd_faults,
+            "bench": cmd_bench}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

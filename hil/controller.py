@@ -23,6 +23,7 @@ import numpy as np
 
 from hil.design import Design
 from hil.estimator import StateEstimator
+from hil.monitor import InnovationMonitor, SampleGate
 from hil.params import RigParams
 from hil.rig_io import Reading
 
@@ -58,13 +59,28 @@ class Supervision:
     max_bus_errors: int = 10
     stale_cycles: int = 5
     catch_dwell: float = 0.02
+    max_theta_rate: float = 30.0
+    max_x_rate: float = 5.0
+    theta_margin: float = 0.01
+    x_margin: float = 0.001
+    stuck_window: float = 0.1
+    innovation_gate: float = 100.0
+    max_gated_in_row: int = 3
 
     @classmethod
     def from_params(cls, p: RigParams) -> Supervision:
-        """Supervision from the rig's limits and driver."""
-        lim = p.limits
+        """Supervision from the rig's limits, driver, drive and encoders.
+
+        The plausible rates are twice the physical bounds: the pendulum's speed after falling from
+        upright to hanging (energy 2 m g l into J + m l^2) and the cart's no-load speed at the voltage
+        limit (drive force balanced by friction and back-EMF). The margins are three counts.
+        """
+        lim, cp, d, enc = p.limits, p.cartpole, p.drive, p.encoders
+        omega_max = math.sqrt(4.0 * cp.m * cp.g * cp.l / (cp.J + cp.m * cp.l**2))
+        v_max = p.driver.v_limit * d.force_per_volt / (cp.b + d.back_emf_damping)
         return cls(theta_max=lim.theta_max, x_max=lim.x_max, catch_angle=lim.catch_angle,
-                   stale_time=lim.stale_time, v_limit=p.driver.v_limit)
+                   stale_time=lim.stale_time, v_limit=p.driver.v_limit, max_theta_rate=2.0 * omega_max,
+                   max_x_rate=2.0 * v_max, theta_margin=3 * enc.pend_rad_per_count, x_margin=3 * enc.cart_m_per_count)
 
 
 class Controller:
@@ -89,6 +105,13 @@ class Controller:
         self.last_sample_ref = 0
         self.cycles_without_sample = 0
         self.in_catch_since: float | None = None
+        self.gate = SampleGate(supervision.max_theta_rate, supervision.max_x_rate, supervision.theta_margin,
+                               supervision.x_margin)
+        self.innovations = InnovationMonitor(block=max(10, round(supervision.stuck_window / design.dt)))
+        self.last_good_time: float | None = None
+        self.sample_ok = False
+        self.gated = 0
+        self._gated_in_row = 0
 
     # -- transitions -----------------------------------------------------------------------------
     def arm(self) -> None:
@@ -121,25 +144,26 @@ class Controller:
             return
         # stale: no new sample for stale_time AND for stale_cycles cycles actually run. The second
         # condition keeps a stall of this process (cycles not run) from passing for a dead encoder.
-        self.cycles_without_sample = 0 if r.sample is not None else self.cycles_without_sample + 1
-        fresh = r.last_sample_time is not None and (
-            t - r.last_sample_time <= self.sup.stale_time or self.cycles_without_sample < self.sup.stale_cycles)
+        self.cycles_without_sample = 0 if self.sample_ok else self.cycles_without_sample + 1
+        fresh = self.last_good_time is not None and (
+            t - self.last_good_time <= self.sup.stale_time or self.cycles_without_sample < self.sup.stale_cycles)
         if self.mode == Mode.IDLE:
             if fresh and self.auto_arm:
                 self.mode = Mode.ARMED
             return
         if not fresh:
-            age = math.inf if r.last_sample_time is None else t - r.last_sample_time
+            age = math.inf if self.last_good_time is None else t - self.last_good_time
             self._fault(t, f"encoder data stale ({age * 1e3:.1f} ms > {self.sup.stale_time * 1e3:.0f} ms)")
             return
         theta, _, x, _ = self.estimator.state
         if self.mode == Mode.ARMED:
             # Outside the catch region the linear filter means nothing: restart it from each sample.
             # Inside, let it run catch_dwell seconds (velocities converge) before taking over.
-            if r.sample is not None and (abs(r.theta) >= self.sup.catch_angle or abs(r.x) >= self.sup.x_max):
+            if self.sample_ok and (abs(r.theta) >= self.sup.catch_angle or abs(r.x) >= self.sup.x_max):
                 self.estimator.reset(r.theta, r.x)
                 self.in_catch_since = None
-            elif r.sample is not None and self.in_catch_since is None:
+                self.innovations.reset()
+            elif self.sample_ok and self.in_catch_since is None:
                 self.in_catch_since = t
             if self.in_catch_since is not None and t - self.in_catch_since >= self.sup.catch_dwell - 1e-9 \
                     and abs(theta) < self.sup.catch_angle and abs(x) < self.sup.x_max:
@@ -147,8 +171,12 @@ class Controller:
                 self.balance_start = t
             return
         # BALANCING
-        if r.sample is not None:
+        if self.sample_ok:
             theta, x = r.theta, r.x
+            if self.innovations.add(self.estimator.nis):
+                self._fault(t, f"encoder stuck: Kalman innovations froze (NIS std {self.innovations.last_std:.3g} "
+                               f"over {self.innovations.block} samples)")
+                return
         if abs(theta) > self.sup.theta_max:
             self._fault(t, f"angle limit: |theta| = {abs(theta):.3f} rad > {self.sup.theta_max} rad")
         elif abs(x) > self.sup.x_max:
@@ -157,11 +185,34 @@ class Controller:
                 self.balance_start is not None and r.status_time is not None and r.status_time > self.balance_start:
             self._fault(t, "motor driver reports " + ("a fault" if r.status.fault_latched else "a watchdog trip"))
 
+    def _innovation_gate(self, r: Reading) -> bool:
+        """False for a sample far outside the filter's prediction (NIS over the gate) once it runs.
+
+        Only ``max_gated_in_row`` in a row: a real disturbance keeps disagreeing and is then believed.
+        """
+        running = self.mode == Mode.BALANCING or (self.mode == Mode.ARMED and self.in_catch_since is not None)
+        if not running or not self.estimator.initialised:
+            return True
+        if self.estimator.innovation_nis(r.theta, r.x) > self.sup.innovation_gate and \
+                self._gated_in_row < self.sup.max_gated_in_row:
+            self._gated_in_row += 1
+            self.gated += 1
+            return False
+        self._gated_in_row = 0
+        return True
+
     def estimate(self, r: Reading) -> None:
-        """Kalman measurement update with a new sample; a missing sample is a predict-only step."""
-        if r.sample is not None:
+        """Kalman update with a new plausible sample; a missing or implausible one is a predict-only step.
+
+        Plausible: within the physics bound of the last accepted sample (:class:`SampleGate`) and, while
+        balancing, within the innovation gate of the filter's prediction.
+        """
+        t = r.sample_time if r.sample_time is not None else 0.0
+        self.sample_ok = r.sample is not None and self._innovation_gate(r) and self.gate.accept(t, r.theta, r.x)
+        if self.sample_ok:
             self.estimator.update(r.theta, r.x)
             self.last_sample_ref = r.sample.counter
+            self.last_good_time = r.sample_time
         else:
             self.estimator.skip_update()
 

@@ -77,6 +77,17 @@ class StateEstimator:
         self.updates += 1
         self._snapshot()
 
+    def innovation_nis(self, theta: float, x: float) -> float:
+        """NIS the measurement (theta, x) would have against the present prediction and its covariance."""
+        x_hat = self.state
+        y0, y1 = theta - x_hat[0], x - x_hat[2]
+        if self.steady:
+            S_inv = self._S_inv
+        else:
+            H = self.kf.H
+            S_inv = np.linalg.inv(H @ self.kf.P @ H.T + self.kf.R).tolist()
+        return S_inv[0][0] * y0 * y0 + 2.0 * S_inv[0][1] * y0 * y1 + S_inv[1][1] * y1 * y1
+
     def skip_update(self) -> None:
         """No sample this cycle: the estimate stays the prediction."""
         self.predict_only += 1

@@ -64,7 +64,7 @@ class Reading:
 class RigInterface:
     """The bus side of the controller: decode, check counters, calibrate; encode and send commands."""
 
-    def __init__(self, io: FrameIO, codec: Codec, enc: Encoders, *, max_sample_gap: int = 127) -> None:
+    def __init__(self, io: FrameIO, codec: Codec, enc: Encoders, *, max_sample_gap: int = 10) -> None:
         self.io, self.codec, self.enc = io, codec, enc
         self.sample_counter = RollingCounter(bits=8, max_gap=max_sample_gap)
         self.command_counter = 0
@@ -88,8 +88,14 @@ class RigInterface:
                     r.bus_errors += 1
                 continue
             if isinstance(rec, EncoderSample):
-                if self.sample_counter.check(rec.counter) != "ok":
-                    self.rx["stale_sample"] += 1
+                verdict = self.sample_counter.check(rec.counter)
+                if verdict != "ok":
+                    # a repeat or a late frame (duplicated, reordered, stale) or a jump (a corrupted
+                    # counter, a restarted node): drop it; after a jump follow the new counter, so one
+                    # bad counter costs one sample
+                    if verdict == "jump":
+                        self.sample_counter.last = rec.counter
+                    self.rx["counter_jump" if verdict == "jump" else "stale_sample"] += 1
                     continue
                 self.rx["EncoderSample"] += 1
                 r.sample = rec

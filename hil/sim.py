@@ -17,12 +17,13 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import can
 import numpy as np
 
+from firmware_sim.faults import Fault
 from firmware_sim.rig import Rig, run_realtime
 from hil.bus import FrameIO, open_bus, wall_offset
 from hil.control_node import ControlNode
@@ -52,6 +53,7 @@ class SimConfig:
     spin: float = 0.0
     single_core: bool = True
     inject: Callable[[int, float], list[can.Message]] | None = None  # lock-step: foreign frames per cycle
+    faults: list[Fault] = field(default_factory=list)
 
 
 @dataclass
@@ -86,10 +88,11 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     rig_io = FrameIO(rig_bus, time_source=clock.now, bus_time_offset=offset)
     t0 = clock.now()
     rig = Rig(p, rig_io, codec=codec, theta0=cfg.theta0, x0=cfg.x0, disturbance_std=cfg.disturbance,
-              seed=cfg.seed, t0=t0)
+              seed=cfg.seed, t0=t0, faults=cfg.faults)
     node = ControlNode(RigInterface(ctl_io, codec, p.encoders), Controller(design, Supervision.from_params(p)))
     period = 1.0 / cfg.rate
     truth = node.telemetry.truth
+    applied = node.telemetry.applied
     stop_requested = should_stop or (lambda: False)
     wall0 = time.perf_counter()
     rig_thread = None
@@ -108,6 +111,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                 node.cycle(t, period)
                 rig.poll(t)  # the command acts from now
                 truth.append(rig.plant.s.mech)
+                applied.append(rig.driver.output(rig.plant.s.at_stop))
                 if tap is not None:
                     while (m := tap.recv(0)) is not None:
                         m.timestamp = t
@@ -130,6 +134,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                 node.cycle(clock.now(), period)
                 s = rig.plant.s
                 truth.append((s.theta, s.theta_dot, s.x, s.x_dot))
+                applied.append(rig.driver.output(s.at_stop))
                 return True
 
             try:
@@ -177,13 +182,17 @@ def frame_counts(node: ControlNode, rig: Rig) -> dict[str, Any]:
     rx = dict(node.rig.rx)
     dropped_ctl = {k: v for k, v in rx.items() if k in (
         "unknown_id", "bad_length", "bad_crc", "bad_value", "error_frame", "remote", "extended", "stale_sample",
-        "foreign_command")}
+        "counter_jump", "foreign_command")}
+    if node.ctl.gate.rejected:
+        dropped_ctl["implausible"] = node.ctl.gate.rejected
+    if node.ctl.gated:
+        dropped_ctl["innovation_gate"] = node.ctl.gated
     dropped_rig = {k: v for k, v in rig_stats["received"].items() if k not in ("ok", "ignored")}
     return {
         "controller": {"sent": dict(node.rig.tx), "received": rx, "dropped": dropped_ctl,
                        "samples_lost_by_counter": node.rig.sample_counter.lost},
         "rig": {"sent": rig_stats["sent"], "received": rig_stats["received"], "dropped": dropped_rig,
-                "driver": rig_stats["driver"]},
+                "driver": rig_stats["driver"], "faults_injected": rig_stats["faults_injected"]},
     }
 
 

@@ -27,6 +27,7 @@ class Telemetry:
 
     rows: list[tuple] = field(default_factory=list)
     truth: list[tuple[float, float, float, float]] = field(default_factory=list)
+    applied: list[float] = field(default_factory=list)  # the voltage the (simulated) driver applies [V]
 
     def append(self, row: tuple) -> None:
         """One cycle's row, in :data:`COLUMNS` order."""
@@ -41,6 +42,8 @@ class Telemetry:
         if len(self.truth) == len(self.rows):
             tr = np.asarray(self.truth, dtype=float)
             out.update({c: tr[:, i] for i, c in enumerate(TRUTH_COLUMNS)})
+        if len(self.applied) == len(self.rows):
+            out["applied_voltage"] = np.asarray(self.applied, dtype=float)
         return out
 
     def write_csv(self, path: str | Path) -> None:

@@ -39,11 +39,14 @@ def test_idle_until_data_then_armed_then_balancing_within_the_catch_angle():
     for k in range(2, 10):
         cmd = c.update(k * 0.001, 0.001, reading(k * 0.001, 0.5, counter=k))
     assert c.mode == Mode.ARMED and not cmd.enable
-    for k in range(10, 30):  # inside the catch angle: the filter gets catch_dwell (20 ms) to converge
+    for k in range(10, 50):  # swinging in at 10 rad/s: still outside the catch angle until 0.3 rad
+        cmd = c.update(k * 0.001, 0.001, reading(k * 0.001, 0.5 - 0.01 * (k - 9), counter=k))
+    assert c.mode == Mode.ARMED and not cmd.enable
+    entered = next(k for k in range(10, 50) if 0.5 - 0.01 * (k - 9) < 0.3)
+    for k in range(50, 70):  # inside the catch angle: the filter gets catch_dwell (20 ms) to converge
         cmd = c.update(k * 0.001, 0.001, reading(k * 0.001, 0.1, counter=k))
-        assert c.mode == Mode.ARMED and not cmd.enable
-    cmd = c.update(0.030, 0.001, reading(0.030, 0.1, counter=30))
     assert c.mode == Mode.BALANCING and cmd.enable
+    assert c.balance_start == pytest.approx((entered + 20) * 0.001)
 
 
 def test_control_law_is_minus_k_x_hat_clamped_to_the_driver_limit():
@@ -66,9 +69,25 @@ def test_limits_end_in_a_safe_stop(theta, x, reason):
     c = controller()
     c.update(0.0, 0.001, reading(0.0, 0.0))
     c.update(0.001, 0.001, reading(0.001, 0.0, counter=1))
-    cmd = c.update(0.002, 0.001, reading(0.002, theta, x, counter=2))
+    steps = 200  # a physically plausible approach to the limit (1.4 m/s, 3.5 rad/s at most)
+    for k in range(1, steps + 1):
+        t = 0.001 + k * 0.001
+        cmd = c.update(t, 0.001, reading(t, theta * k / steps, x * k / steps, counter=k + 1))
+        if c.mode == Mode.FAULT:
+            break
     assert c.mode == Mode.FAULT and reason in c.reason
     assert (cmd.voltage, cmd.enable) == (0.0, False)
+
+
+def test_an_implausible_jump_is_rejected_as_a_lost_sample():
+    c = controller()
+    c.update(0.0, 0.001, reading(0.0, 0.0))
+    c.update(0.001, 0.001, reading(0.001, 0.0, counter=1))
+    updates = c.estimator.updates
+    c.update(0.002, 0.001, reading(0.002, 0.4, counter=2))  # 0.4 rad in 1 ms: a glitch, not physics
+    assert c.gate.rejected + c.gated == 1 and c.estimator.updates == updates and c.mode == Mode.BALANCING
+    c.update(0.003, 0.001, reading(0.003, 0.001, counter=3))
+    assert c.estimator.updates == updates + 1
 
 
 def test_stale_data_is_a_fault_after_the_stale_time_and_enough_cycles():

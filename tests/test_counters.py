@@ -24,3 +24,11 @@ def test_next_counter_always_passes(bits, start):
     c.check(start)
     assert c.check(next_counter(start, bits)) == "ok"
     assert c.lost == 0
+
+
+def test_a_frame_behind_the_last_one_is_late_not_a_jump():
+    c = RollingCounter(bits=8, max_gap=10)
+    c.check(100)
+    assert c.check(98) == "late"
+    assert c.check(160) == "jump"
+    assert c.last == 100

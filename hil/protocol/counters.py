@@ -10,8 +10,9 @@ class RollingCounter:
     """Checks a received rolling counter of ``bits`` bits.
 
     A frame is accepted when the counter advanced by 1..``max_gap`` (gap - 1 frames were lost);
-    a repeat (advance 0) or a larger jump is rejected. The first frame, and the first after
-    :meth:`reset`, is always accepted.
+    a repeat (advance 0), a late frame (behind the last one by at most ``max_gap``: duplicated or
+    reordered) or a larger jump is rejected. The first frame, and the first after :meth:`reset`, is
+    always accepted.
     """
 
     bits: int
@@ -31,12 +32,12 @@ class RollingCounter:
         return (value - self.last) % self.modulo
 
     def check(self, value: int) -> str:
-        """``ok``, ``repeat`` or ``jump``; on ``ok`` the counter is taken and lost frames are added up."""
+        """``ok``, ``repeat``, ``late`` or ``jump``; on ``ok`` the counter is taken and lost frames added up."""
         step = self.advance(value)
         if step == 0:
             return "repeat"
         if step > self.max_gap:
-            return "jump"
+            return "late" if step >= self.modulo - self.max_gap else "jump"
         self.lost += step - 1
         self.last = value
         return "ok"
