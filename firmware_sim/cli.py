@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 from firmware_sim.rig import Rig, run_realtime
 from hil import params as params_mod
-from hil.bus import FrameIO, add_bus_arguments, bus_from_args, id_filters
+from hil.bus import FrameIO, add_bus_arguments, bus_from_args, filter_ids, id_filters
 from hil.cli import _finite, _Parser, _positive, add_fault_arguments, faults_from_args
 from hil.errors import HilError
 from hil.loop import RealClock, Tuning, TuningError, tuned
@@ -72,7 +72,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from hil.bench_frames import FrameRecorder
 
         recorder = FrameRecorder()
-    io = FrameIO(bus, time_source=clock.now, listener=recorder)
+    io = FrameIO(bus, time_source=clock.now, listener=recorder, accept_ids=filter_ids(rig_filters()))
     try:
         rig = Rig(p, io, theta0=args.theta0, x0=args.x0, disturbance_std=args.disturbance, seed=args.seed,
                   t0=clock.now(), faults=faults)

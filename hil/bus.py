@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import ast
 import time
-from collections import Counter
+from collections import Counter, deque
 from typing import Any
 
 import can
@@ -75,7 +75,9 @@ def open_bus(
         config["fd"] = True
     if data_bitrate is not None:
         config["data_bitrate"] = data_bitrate
-    if can_filters is not None:
+    if can_filters is not None and config.get("interface") == "socketcan":
+        # kernel filters; elsewhere FrameIO filters (python-can's software filters make recv(timeout=0)
+        # return None at the first frame they drop, which would end a drain of the queue early)
         config["can_filters"] = can_filters
     config["receive_own_messages"] = receive_own_messages
     if interface is None and ignore_config:
@@ -111,6 +113,11 @@ def wall_offset(now: Any) -> float:
         if b - a < best:
             best, offset = b - a, w - (a + b) / 2
     return offset
+
+
+def filter_ids(filters: list[dict[str, int]]) -> set[int]:
+    """The exact IDs of :func:`id_filters` filters."""
+    return {f["can_id"] for f in filters}
 
 
 def id_filters(ids: list[int]) -> list[dict[str, int]]:
@@ -149,8 +156,10 @@ class FrameIO:
     """
 
     def __init__(self, bus: can.BusABC, *, time_source: Any = None, listener: can.Listener | None = None,
-                 bus_time_offset: float | None = None) -> None:
+                 bus_time_offset: float | None = None, accept_ids: set[int] | None = None) -> None:
         self.bus = bus
+        self.accept_ids = accept_ids
+        self._sent_recently: deque[tuple[int, bytes]] = deque(maxlen=16)
         self.stats: Counter[str] = Counter()
         self.last_error: str | None = None
         self._time_source = time_source
@@ -167,6 +176,7 @@ class FrameIO:
             self.last_error = f"send 0x{arbitration_id:03X}: {err}"
             return False
         self.stats["tx"] += 1
+        self._sent_recently.append((arbitration_id, bytes(data)))
         if self.listener is not None:
             msg.timestamp = self._time_source() if self._time_source is not None else msg.timestamp
             msg.is_rx = False
@@ -185,15 +195,34 @@ class FrameIO:
         return True
 
     def recv(self, timeout: float = 0.0) -> can.Message | None:
-        """The next received frame, or None after ``timeout`` [s] (0: poll)."""
-        try:
-            msg = self.bus.recv(timeout=timeout)
-        except (can.CanError, OSError, ValueError) as err:
-            self.stats["rx_fault"] += 1
-            self.last_error = f"recv: {err}"
-            return None
-        if msg is None:
-            return None
+        """The next received frame, or None after ``timeout`` [s] (0: poll).
+
+        Frames outside ``accept_ids`` (error frames always pass) are counted as ``rx_filtered`` and
+        skipped; so are echoes of this FrameIO's own recent frames (``rx_own_echo``: udp_multicast
+        hands a sender its own frames back).
+        """
+        deadline = None
+        while True:
+            try:
+                msg = self.bus.recv(timeout=timeout)
+            except (can.CanError, OSError, ValueError) as err:
+                self.stats["rx_fault"] += 1
+                self.last_error = f"recv: {err}"
+                return None
+            if msg is None:
+                return None
+            if not msg.is_error_frame:
+                if self.accept_ids is not None and msg.arbitration_id not in self.accept_ids:
+                    self.stats["rx_filtered"] += 1
+                elif self._sent_recently and (msg.arbitration_id, bytes(msg.data)) in self._sent_recently:
+                    self.stats["rx_own_echo"] += 1
+                else:
+                    break
+            else:
+                break
+            if timeout:  # keep waiting for a wanted frame, up to the original timeout
+                deadline = deadline or time.perf_counter() + timeout
+                timeout = max(0.0, deadline - time.perf_counter())
         self.stats["rx"] += 1
         if msg.is_error_frame:
             self.stats["rx_error_frames"] += 1

@@ -10,7 +10,7 @@ from typing import Any
 
 import can
 
-from hil.bus import FrameIO, bus_from_args, id_filters, wall_offset
+from hil.bus import FrameIO, bus_from_args, filter_ids, id_filters, wall_offset
 from hil.control_node import ControlNode
 from hil.controller import Controller, Mode, Supervision
 from hil.design import Design
@@ -62,9 +62,11 @@ def run_controller(p: RigParams, design: Design, args: argparse.Namespace, *,
     """Open the bus, run the control loop until the duration, a fault or ``should_stop``; always safe-stop."""
     codec = default_codec()
     clock = RealClock()
-    bus = bus_from_args(args, can_filters=controller_filters())
+    filters = controller_filters()
+    bus = bus_from_args(args, can_filters=filters)
     logger = can.Logger(args.trace) if getattr(args, "trace", None) else None
-    io = FrameIO(bus, time_source=clock.now, listener=logger, bus_time_offset=wall_offset(clock.now))
+    io = FrameIO(bus, time_source=clock.now, listener=logger, bus_time_offset=wall_offset(clock.now),
+                 accept_ids=filter_ids(filters))
     node = ControlNode(RigInterface(io, codec, p.encoders), Controller(design, Supervision.from_params(p)))
     period = design.dt
     wall0 = time.perf_counter()

@@ -1,0 +1,74 @@
+"""FrameIO: filters in software without ending a drain early, drops its own echoes, never raises."""
+
+from __future__ import annotations
+
+import uuid
+
+import can
+import pytest
+
+from hil.bus import FrameIO, id_filters, open_bus, parse_bus_kwargs
+from hil.errors import BusError
+
+
+def pair(**kw):
+    ch = uuid.uuid4().hex
+    return (FrameIO(open_bus("virtual", ch, ignore_config=True), **kw),
+            FrameIO(open_bus("virtual", ch, ignore_config=True)))
+
+
+def test_a_drain_goes_past_frames_that_are_not_ours():
+    rx, tx = pair(accept_ids={0x110})
+    for arb in (0x555, 0x556, 0x110, 0x557, 0x110):
+        tx.send(arb, b"\x00" * 8)
+    got = []
+    while (m := rx.recv(0.0)) is not None:
+        got.append(m.arbitration_id)
+    assert got == [0x110, 0x110]
+    assert rx.stats["rx_filtered"] == 3
+    rx.shutdown()
+    tx.shutdown()
+
+
+def test_error_frames_always_pass_the_filter():
+    rx, tx = pair(accept_ids={0x110})
+    tx.send_message(can.Message(arbitration_id=0x4, is_error_frame=True, data=bytes(8)))
+    m = rx.recv(0.0)
+    assert m is not None and m.is_error_frame and rx.stats["rx_error_frames"] == 1
+    rx.shutdown()
+    tx.shutdown()
+
+
+def test_own_echoes_are_dropped_but_a_different_frame_on_the_same_id_is_not():
+    ch = uuid.uuid4().hex
+    io = FrameIO(open_bus("virtual", ch, ignore_config=True, receive_own_messages=True))
+    io.send(0x101, b"\x01\x02")
+    assert io.recv(0.0) is None and io.stats["rx_own_echo"] == 1
+    other = FrameIO(open_bus("virtual", ch, ignore_config=True))
+    other.send(0x101, b"\x09\x09")
+    m = io.recv(0.0)
+    assert m is not None and bytes(m.data) == b"\x09\x09"
+    io.shutdown()
+    other.shutdown()
+
+
+def test_a_closed_bus_is_counted_not_raised():
+    io = FrameIO(open_bus("virtual", uuid.uuid4().hex, ignore_config=True))
+    io.bus.shutdown()
+    assert io.send(0x101, b"\x00") is False and io.stats["tx_error"] == 1
+    assert io.recv(0.0) is None and io.stats["rx_fault"] == 1
+
+
+def test_opening_errors_are_bus_errors_with_a_hint():
+    with pytest.raises(BusError, match="cannot open CAN bus socketcan:nonexistent9"):
+        open_bus("socketcan", "nonexistent9", ignore_config=True)
+    with pytest.raises(BusError, match="no --interface"):
+        open_bus(None, None, ignore_config=True)
+
+
+def test_bus_kwargs_and_filters():
+    assert parse_bus_kwargs(["a=1", "b=x", "c=[1, 2]"]) == {"a": 1, "b": "x", "c": [1, 2]}
+    with pytest.raises(BusError):
+        parse_bus_kwargs(["novalue"])
+    assert id_filters([0x110, 0x101, 0x110]) == [{"can_id": 0x101, "can_mask": 0x7FF, "extended": False},
+                                                 {"can_id": 0x110, "can_mask": 0x7FF, "extended": False}]
