@@ -35,6 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (disturbances)")
     p.add_argument("--disturbance", type=_finite, default=0.0, help="random force on the cart, std [N]")
     p.add_argument("--json", action="store_true", help="print the final counters as JSON")
+    p.add_argument("--hold", choices=("off", "start", "always"), default="start",
+                   help="a simulated assistant holds the pendulum at --theta0 until the driver is enabled: "
+                        "'start' only at power-up (default), 'always' also after every disable (so a restarted "
+                        "controller can catch it again), 'off' never")
     add_fault_arguments(p)
     t = p.add_argument_group("timing (hil bench)")
     t.add_argument("--frame-log", metavar="FILE.csv", default=None,
@@ -75,7 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     io = FrameIO(bus, time_source=clock.now, listener=recorder, accept_ids=filter_ids(rig_filters()))
     try:
         rig = Rig(p, io, theta0=args.theta0, x0=args.x0, disturbance_std=args.disturbance, seed=args.seed,
-                  t0=clock.now(), faults=faults)
+                  t0=clock.now(), faults=faults, hold=args.hold)
     except ValueError as err:
         io.shutdown()
         print(f"firmware-sim: error: {err}", file=sys.stderr)

@@ -38,6 +38,7 @@ class Rig:
         seed: int = 0,
         t0: float = 0.0,
         faults: list[Fault] | None = None,
+        hold: str = "off",
     ) -> None:
         self.p = p
         self.codec = codec or default_codec()
@@ -58,6 +59,12 @@ class Rig:
         self._rng = random.Random(seed)
         self._disturbance = 0.0
         self.on_sample: Callable[[float], None] | None = None
+        if hold not in HOLD_MODES:
+            raise ValueError(f"hold must be one of {', '.join(HOLD_MODES)}, got {hold!r}")
+        self.hold = hold
+        self.theta_hold = theta0
+        self.held = hold != "off"
+        self.releases = 0
         self.stalls: list[float] = []  # host stalls the rig's own clock paused through [s] (run_realtime)
 
     @property
@@ -65,10 +72,30 @@ class Rig:
         """The plant's time [s]."""
         return self.plant.s.t
 
+    def _update_hold(self) -> None:
+        """The simulated assistant: holds the pendulum still at theta0 until the driver is enabled.
+
+        ``start``: only until the first enable; ``always``: also whenever the driver is disabled again
+        (a catcher that puts the pendulum back upright where the cart is, so a restarted controller can
+        take over again).
+        """
+        if self.held and self.driver.enabled:
+            self.held = False
+            self.releases += 1
+        elif not self.held and self.hold == "always" and not self.driver.enabled:
+            self.held = True
+        if self.held:
+            s = self.plant.s
+            s.theta, s.theta_dot, s.x_dot = self.theta_hold, 0.0, 0.0
+
     def advance_to(self, now: float) -> None:
         """Integrate the physics up to ``now`` [s] with the driver's present output."""
         dt = now - self.plant.s.t
-        if dt > 0:
+        if self.hold != "off":
+            self._update_hold()
+        if dt > 0 and self.held:
+            self.plant.s.t = now
+        elif dt > 0:
             v = self.driver.output(self.plant.s.at_stop)
             self.plant.advance(dt, v, self._disturbance)
             self.plant.s.t = now  # no drift from summing substeps
@@ -112,10 +139,14 @@ class Rig:
             "driver": {"accepted": self.driver.accepted, "rejected": self.driver.rejected,
                        "watchdog_trips": self.driver.trips, "enabled": self.driver.enabled},
             "end_stop_impacts": self.plant.s.impacts,
+            "held": self.held, "hold_releases": self.releases,
             "host_stalls": {"count": len(self.stalls), "max_s": max(self.stalls, default=0.0)},
             "io": dict(self.io.stats),
             "faults_injected": dict(self.faults.injected) if self.faults is not None else {},
         }
+
+
+HOLD_MODES = ("off", "start", "always")
 
 
 class StallCompensatedClock:

@@ -103,6 +103,22 @@ def bus_from_args(args: argparse.Namespace, *, can_filters: list[dict[str, int]]
     )
 
 
+# linux/can/error.h: error classes in the error frame's ID, controller status in data[1]
+_ERR_CLASSES = ((0x001, "TX timeout"), (0x002, "lost arbitration"), (0x004, "controller problem"),
+                (0x008, "protocol violation"), (0x010, "transceiver"), (0x020, "no ACK"),
+                (0x040, "bus-off"), (0x080, "bus error"), (0x100, "controller restarted"))
+_ERR_CTRL = ((0x01, "RX overflow"), (0x02, "TX overflow"), (0x04, "RX warning"), (0x08, "TX warning"),
+             (0x10, "RX error-passive"), (0x20, "TX error-passive"), (0x40, "back to error-active"))
+
+
+def describe_error_frame(msg: can.Message) -> tuple[str, bool]:
+    """(what a SocketCAN error frame reports, whether it means bus-off)."""
+    what = [name for bit, name in _ERR_CLASSES if msg.arbitration_id & bit]
+    if msg.arbitration_id & 0x004 and len(msg.data) > 1:
+        what += [name for bit, name in _ERR_CTRL if msg.data[1] & bit]
+    return ", ".join(what) or "error frame", bool(msg.arbitration_id & 0x040)
+
+
 def wall_offset(now: Any) -> float:
     """Wall time (``time.time``, the stamp python-can backends give) minus ``now()`` [s], best of 5 reads."""
     best, offset = float("inf"), 0.0

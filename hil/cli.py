@@ -120,6 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--trace", metavar="FILE", help="CAN trace (python-can logger; suffix .log/.asc/.blf)")
     s.add_argument("--telemetry", metavar="FILE.csv", help="per-cycle telemetry file")
     add_fault_arguments(s)
+    s.add_argument("--recover", action="store_true", help="re-arm after stale data or a limit (see hil run)")
+    s.add_argument("--hold", choices=("off", "start", "always"), default="off",
+                   help="the simulated assistant holding the pendulum until the driver is enabled (see firmware-sim)")
 
     r = sub.add_parser("run", help="run the controller against a rig on a CAN bus")
     _add_params_args(r)
@@ -130,6 +133,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--trace", metavar="FILE", help="CAN trace (python-can logger; suffix .log/.asc/.blf)")
     r.add_argument("--telemetry", metavar="FILE.csv", help="per-cycle telemetry file")
     r.add_argument("--plot", metavar="FILE.png", help="plot the run")
+    r.add_argument("--recover", action="store_true",
+                   help="after stale encoder data or a limit, safe-stop and wait: catch again when fresh data "
+                        "and an upright pendulum come back (driver faults, bus errors and foreign senders stay "
+                        "latched)")
 
     fa = sub.add_parser("faults", help="run every fault scenario in lock-step and print the outcome table")
     _add_params_args(fa)
@@ -227,7 +234,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     stop_reason: list[str] = []
     _install_stop_signals(stop_reason.append)
     cfg = SimConfig(duration=args.duration, theta0=args.theta0, x0=args.x0, rate=rate, lockstep=args.lockstep,
-                    seed=args.seed, disturbance=args.disturbance, trace=args.trace, faults=faults_from_args(args))
+                    seed=args.seed, disturbance=args.disturbance, trace=args.trace, faults=faults_from_args(args),
+                    hold=args.hold, recover=args.recover)
     result = run_sim(p, d, cfg, should_stop=lambda: bool(stop_reason))
     if stop_reason:
         result.summary["interrupted_by"] = stop_reason[0]

@@ -57,6 +57,8 @@ class Supervision:
     stale_time: float
     v_limit: float
     max_bus_errors: int = 10
+    max_tx_failures: int = 3
+    recover_holdoff: float = 0.2
     stale_cycles: int = 5
     catch_dwell: float = 0.02
     max_theta_rate: float = 30.0
@@ -86,7 +88,8 @@ class Supervision:
 class Controller:
     """LQR on a Kalman estimate, with the supervision state machine."""
 
-    def __init__(self, design: Design, supervision: Supervision, *, auto_arm: bool = True) -> None:
+    def __init__(self, design: Design, supervision: Supervision, *, auto_arm: bool = True,
+                 recover: bool = False) -> None:
         if design.model.input != "voltage":
             raise ValueError(f"the controller drives a motor: it needs a voltage-input design, not "
                              f"{design.model.input}")
@@ -102,6 +105,10 @@ class Controller:
         self.balance_start: float | None = None
         self.u = 0.0
         self.bus_errors = 0
+        self.recover = recover
+        self.recoveries = 0
+        self.fault_kind = ""
+        self.faults: list[tuple[float, str]] = []  # every fault of the run: (time, reason)
         self.last_sample_ref = 0
         self.cycles_without_sample = 0
         self.in_catch_since: float | None = None
@@ -124,23 +131,49 @@ class Controller:
             self.mode = Mode.STOPPED
             self.reason = reason
 
-    def _fault(self, t: float, reason: str) -> None:
+    def _fault(self, t: float, reason: str, kind: str = "latched") -> None:
+        """Enter FAULT. ``kind``: ``stale`` and ``limit`` faults may recover (``recover=True``)."""
         if self.mode != Mode.FAULT:
             self.mode = Mode.FAULT
             self.reason = reason
             self.fault_time = t
+            self.fault_kind = kind
+            self.faults.append((t, reason))
+
+    def _try_recover(self, t: float) -> None:
+        """FAULT -> ARMED when recovery is on, the fault was stale data or a limit, and data are fresh again."""
+        if not (self.recover and self.fault_kind in ("stale", "limit") and self.sample_ok):
+            return
+        if self.fault_time is not None and t - self.fault_time < self.sup.recover_holdoff:
+            return
+        self.mode = Mode.ARMED
+        self.reason = ""
+        self.recoveries += 1
+        self.in_catch_since = None
+        self.balance_start = None
+        self.gate.reset()
+        self.innovations.reset()
+        self.estimator.initialised = False  # the next accepted sample restarts the filter
 
     # -- one cycle -------------------------------------------------------------------------------
     def supervise(self, t: float, r: Reading) -> None:
         """Check limits, freshness, driver and bus; move the state machine. Pure bookkeeping."""
         self.bus_errors += r.bus_errors
+        if self.mode == Mode.FAULT:
+            self._try_recover(t)
         if self.mode in (Mode.FAULT, Mode.STOPPED):
+            return
+        if r.bus_off:
+            self._fault(t, f"bus-off ({r.bus_error_text})")
+            return
+        if r.tx_failures_in_row >= self.sup.max_tx_failures:
+            self._fault(t, f"cannot send on the bus ({r.tx_failures_in_row} commands in a row failed)")
             return
         if r.foreign_commands:
             self._fault(t, f"foreign node sending on the motor command ID ({r.foreign_commands} frames)")
             return
         if self.bus_errors > self.sup.max_bus_errors:
-            self._fault(t, f"bus errors ({self.bus_errors})")
+            self._fault(t, f"bus errors ({self.bus_errors}; last: {r.bus_error_text or 'error frames'})")
             return
         # stale: no new sample for stale_time AND for stale_cycles cycles actually run. The second
         # condition keeps a stall of this process (cycles not run) from passing for a dead encoder.
@@ -153,7 +186,7 @@ class Controller:
             return
         if not fresh:
             age = math.inf if self.last_good_time is None else t - self.last_good_time
-            self._fault(t, f"encoder data stale ({age * 1e3:.1f} ms > {self.sup.stale_time * 1e3:.0f} ms)")
+            self._fault(t, f"encoder data stale ({age * 1e3:.1f} ms > {self.sup.stale_time * 1e3:.0f} ms)", "stale")
             return
         theta, _, x, _ = self.estimator.state
         if self.mode == Mode.ARMED:
@@ -178,9 +211,9 @@ class Controller:
                                f"over {self.innovations.block} samples)")
                 return
         if abs(theta) > self.sup.theta_max:
-            self._fault(t, f"angle limit: |theta| = {abs(theta):.3f} rad > {self.sup.theta_max} rad")
+            self._fault(t, f"angle limit: |theta| = {abs(theta):.3f} rad > {self.sup.theta_max} rad", "limit")
         elif abs(x) > self.sup.x_max:
-            self._fault(t, f"cart limit: |x| = {abs(x):.3f} m > {self.sup.x_max} m")
+            self._fault(t, f"cart limit: |x| = {abs(x):.3f} m > {self.sup.x_max} m", "limit")
         elif r.status is not None and (r.status.fault_latched or r.status.watchdog_tripped) and \
                 self.balance_start is not None and r.status_time is not None and r.status_time > self.balance_start:
             self._fault(t, "motor driver reports " + ("a fault" if r.status.fault_latched else "a watchdog trip"))

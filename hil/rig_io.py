@@ -13,7 +13,7 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
-from hil.bus import FrameIO
+from hil.bus import FrameIO, describe_error_frame
 from hil.params import Encoders
 from hil.protocol import (
     Codec,
@@ -58,6 +58,9 @@ class Reading:
     status_time: float | None = None
     foreign_commands: int = 0
     bus_errors: int = 0
+    bus_off: bool = False
+    bus_error_text: str = ""
+    tx_failures_in_row: int = 0
     heartbeats: dict[str, float] | None = None
 
 
@@ -76,6 +79,7 @@ class RigInterface:
         self.status_time: float | None = None
         self.heartbeats: dict[str, float] = {}
         self._io_faults = 0
+        self.tx_failures_in_row = 0
 
     def read(self, now: float) -> Reading:
         """Drain the bus at ``now``; the newest accepted encoder sample and the latest status."""
@@ -86,6 +90,8 @@ class RigInterface:
                 self.rx[reason] += 1
                 if reason == "error_frame":
                     r.bus_errors += 1
+                    r.bus_error_text, off = describe_error_frame(frame)
+                    r.bus_off = r.bus_off or off
                 continue
             if isinstance(rec, EncoderSample):
                 verdict = self.sample_counter.check(rec.counter)
@@ -111,8 +117,11 @@ class RigInterface:
                 self.rx["foreign_command"] += 1
                 r.foreign_commands += 1
         faults = self.io.stats["rx_fault"]
-        r.bus_errors += faults - self._io_faults
+        if faults > self._io_faults:
+            r.bus_errors += faults - self._io_faults
+            r.bus_error_text = self.io.last_error or "receive failed"
         self._io_faults = faults
+        r.tx_failures_in_row = self.tx_failures_in_row
         if r.sample is not None:
             r.theta, r.x = calibrate(self.enc, r.sample)
             self.last_sample, self.last_sample_time = r.sample, r.sample_time
@@ -133,6 +142,7 @@ class RigInterface:
             arb, data = self.codec.encode(MotorCommand(0.0, False, self.command_counter, sample_ref))
         self.command_counter = next_counter(self.command_counter, 4)
         ok = self.io.send(arb, data)
+        self.tx_failures_in_row = 0 if ok else self.tx_failures_in_row + 1
         self.tx["MotorCommand" if ok else "MotorCommand_failed"] += 1
         return ok
 

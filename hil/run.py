@@ -41,6 +41,8 @@ def run_summary(node: ControlNode, timing: LoopTiming, wall: float) -> dict[str,
                          and ctl.reason in ("", "end of run", "SIGINT", "SIGTERM") and abs(theta) < SETTLE_BAND),
         "final_mode": ctl.mode.name.lower(),
         "reason": ctl.reason,
+        "faults": [{"t_s": t - (tel["t"][0] if tel["t"].size else 0.0), "reason": why} for t, why in ctl.faults],
+        "recoveries": ctl.recoveries,
         "final_theta_rad": theta,
         "final_x_m": ctl.estimator.state[2],
         "max_abs_voltage_v": float(abs(tel["voltage"]).max()) if tel["voltage"].size else 0.0,
@@ -67,12 +69,14 @@ def run_controller(p: RigParams, design: Design, args: argparse.Namespace, *,
     logger = can.Logger(args.trace) if getattr(args, "trace", None) else None
     io = FrameIO(bus, time_source=clock.now, listener=logger, bus_time_offset=wall_offset(clock.now),
                  accept_ids=filter_ids(filters))
-    node = ControlNode(RigInterface(io, codec, p.encoders), Controller(design, Supervision.from_params(p)))
+    ctl = Controller(design, Supervision.from_params(p), recover=getattr(args, "recover", False))
+    node = ControlNode(RigInterface(io, codec, p.encoders), ctl)
     period = design.dt
     wall0 = time.perf_counter()
 
     def cycle(k: int, t: float) -> bool:
-        return node.cycle(clock.now(), period) != Mode.FAULT
+        mode = node.cycle(clock.now(), period)
+        return mode != Mode.FAULT or (ctl.recover and ctl.fault_kind in ("stale", "limit"))
 
     timing = LoopTiming(capacity=0, period=period)
     try:

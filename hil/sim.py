@@ -54,6 +54,8 @@ class SimConfig:
     single_core: bool = True
     inject: Callable[[int, float], list[can.Message]] | None = None  # lock-step: foreign frames per cycle
     faults: list[Fault] = field(default_factory=list)
+    hold: str = "off"  # the rig's simulated assistant (firmware_sim.rig.Rig)
+    recover: bool = False  # the controller re-arms after stale data or a limit
 
 
 @dataclass
@@ -88,8 +90,9 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     rig_io = FrameIO(rig_bus, time_source=clock.now, bus_time_offset=offset)
     t0 = clock.now()
     rig = Rig(p, rig_io, codec=codec, theta0=cfg.theta0, x0=cfg.x0, disturbance_std=cfg.disturbance,
-              seed=cfg.seed, t0=t0, faults=cfg.faults)
-    node = ControlNode(RigInterface(ctl_io, codec, p.encoders), Controller(design, Supervision.from_params(p)))
+              seed=cfg.seed, t0=t0, faults=cfg.faults, hold=cfg.hold)
+    node = ControlNode(RigInterface(ctl_io, codec, p.encoders),
+                       Controller(design, Supervision.from_params(p), recover=cfg.recover))
     period = 1.0 / cfg.rate
     truth = node.telemetry.truth
     applied = node.telemetry.applied
@@ -205,7 +208,8 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
     theta = np.array([wrap_angle(v) for v in tel["theta_true"]]) if has_truth else tel["theta_est"]
     x = tel["x_true"] if has_truth else tel["x_est"]
     ctl = node.ctl
-    balanced_mode = ctl.mode in (Mode.BALANCING, Mode.STOPPED) and ctl.reason in ("", "end of run")
+    balanced_mode = ctl.mode in (Mode.BALANCING, Mode.STOPPED) and ctl.reason in ("", "end of run") and \
+        (ctl.recoveries > 0 or not ctl.faults)
     final_theta = float(theta[-1]) if theta.size else math.nan
     balanced = bool(balanced_mode and ctl.balance_start is not None and abs(final_theta) < SETTLE_BAND
                     and rig.plant.s.impacts == 0)
@@ -229,6 +233,8 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
         "max_abs_voltage_v": float(np.max(np.abs(tel["voltage"]))) if tel["voltage"].size else 0.0,
         "voltage_limit_v": node.ctl.sup.v_limit,
         "end_stop_impacts": rig.plant.s.impacts,
+        "faults": [{"t_s": ft - (tel["t"][0] if tel["t"].size else 0.0), "reason": why} for ft, why in ctl.faults],
+        "recoveries": ctl.recoveries,
         "host_stalls": {"count": len(rig.stalls), "max_s": max(rig.stalls, default=0.0)},
         "cycles": timing.cycles,
         "rate_hz": rate,
