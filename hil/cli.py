@@ -144,8 +144,10 @@ def build_parser() -> argparse.ArgumentParser:
     fa.add_argument("--json", action="store_true", help="machine-readable rows")
 
     from hil.bench import add_bench_parser
+    from hil.check import add_check_parser
 
     add_bench_parser(sub)
+    add_check_parser(sub)
 
     pl = sub.add_parser("plot", help="plot a telemetry file")
     pl.add_argument("telemetry", help="telemetry CSV written by --telemetry")
@@ -305,8 +307,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return run_bench(args)
 
 
-COMMANDS = {"design": cmd_design, "sim": cmd_sim, "run": cmd_run, "plot": cmd_plot, "faults": cmd_faults,
-            "bench": cmd_bench}
+def cmd_check(args: argparse.Namespace) -> int:
+    """``hil check``: exit 0 when the rig looks right, 1 when it does not."""
+    from hil.check import format_report, run_check
+
+    report = run_check(_load_params(args), args)
+    print(json.dumps(report, indent=2, default=str) if args.json else format_report(report))
+    return EXIT_OK if report["ok"] else EXIT_NOT_BALANCED
+
+
+COMMANDS = {"check": cmd_check, "design": cmd_design, "sim": cmd_sim, "run": cmd_run, "plot": cmd_plot,
+            "faults": cmd_faults, "bench": cmd_bench}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
