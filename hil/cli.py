@@ -67,7 +67,10 @@ def _add_params_args(p: argparse.ArgumentParser) -> None:
                    help="override one parameter, e.g. cartpole.b=0 (repeatable)")
 
 
-def _add_design_args(p: argparse.ArgumentParser) -> None:
+def _add_design_args(p: argparse.ArgumentParser, *, frozen: bool = False) -> None:
+    if frozen:
+        p.add_argument("--design", metavar="FILE.json", default=None,
+                       help="run this frozen design (hil design --json output) instead of designing at start-up")
     p.add_argument("--rate", type=_positive, default=None, help="loop rate [Hz] (default: the params' control.rate)")
     p.add_argument("--q", type=_floats(4), default=None, metavar="Q1,Q2,Q3,Q4",
                    help="diagonal of Q on [theta, theta_dot, x, x_dot] (default 250,0,10,0)")
@@ -126,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run the controller against a rig on a CAN bus")
     _add_params_args(r)
-    _add_design_args(r)
+    _add_design_args(r, frozen=True)
     add_bus_arguments(r)
     r.add_argument("--duration", type=_positive, default=None, help="seconds to run (default: until SIGINT)")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -161,8 +164,19 @@ def _load_params(args: argparse.Namespace) -> params_mod.RigParams:
 
 
 def _make_design(args: argparse.Namespace, p: params_mod.RigParams, kind: str | None = None) -> Any:
-    from hil.design import make_design
+    from hil.design import design_from_report, make_design
 
+    if getattr(args, "design", None):
+        try:
+            with open(args.design, encoding="utf-8") as fh:
+                d = design_from_report(json.load(fh))
+        except (OSError, json.JSONDecodeError) as err:
+            raise HilError(f"cannot read design {args.design}: {err}") from None
+        if kind and d.model.input != kind:
+            raise HilError(f"design {args.design} is for {d.model.input} input; this needs {kind}")
+        if args.rate and abs(1.0 / d.dt - args.rate) > 1e-9:
+            raise HilError(f"design {args.design} is for {1.0 / d.dt:g} Hz, not --rate {args.rate:g}")
+        return d
     return make_design(p, kind=kind or getattr(args, "input", None), rate=args.rate, q=args.q, r=args.r)
 
 

@@ -205,6 +205,47 @@ def design_report(d: Design) -> dict[str, object]:
         "kalman_gain": d.K_f.tolist(),
         "kalman_predictor_gain": d.L_pred.tolist(),
         "kalman_poles": _cplx(d.estimator_poles),
+        "kalman_covariance": d.P.tolist(),
+        "process_noise": d.Qn.tolist(),
+        "measurement_noise": d.Rn.tolist(),
+        "disturbance_input": d.G_d.tolist(),
         "controllable": True,
         "observable": True,
     }
+
+
+def design_from_report(rep: dict) -> Design:
+    """Rebuild a :class:`Design` from :func:`design_report` output (``hil design --json``), checked.
+
+    A frozen design runs exactly the gains that were reviewed, and needs no python-control at start-up.
+    :class:`DesignError` when a field is missing, malformed, or the closed loop or filter is not stable.
+    """
+    try:
+        arr = {k: np.asarray(rep[k], dtype=float) for k in (
+            "A", "B", "C", "D", "Q", "K_continuous", "K_discrete", "Ad", "Bd", "kalman_gain",
+            "kalman_predictor_gain", "kalman_covariance", "process_noise", "measurement_noise", "disturbance_input")}
+        dt = 1.0 / float(rep["rate_hz"])
+        R = np.atleast_2d(float(rep["R"]))
+        kind = str(rep["input"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise DesignError(f"not a design report: {err}") from None
+    shapes = {"A": (4, 4), "B": (4, 1), "C": (2, 4), "Ad": (4, 4), "Bd": (4, 1), "kalman_gain": (4, 2),
+              "kalman_covariance": (4, 4), "process_noise": (4, 4), "measurement_noise": (2, 2)}
+    for key, shape in shapes.items():
+        if arr[key].shape != shape or not np.all(np.isfinite(arr[key])):
+            raise DesignError(f"design report: {key} must be a finite {shape[0]}x{shape[1]} matrix")
+    if arr["K_discrete"].size != 4 or not np.all(np.isfinite(arr["K_discrete"])):
+        raise DesignError("design report: K_discrete must be 4 finite numbers")
+    K_d = arr["K_discrete"].reshape(1, 4)
+    poles_d = np.linalg.eigvals(arr["Ad"] - arr["Bd"] @ K_d)
+    if not np.all(np.abs(poles_d) < 1):
+        raise DesignError(f"design report: the discrete closed loop is not stable (|poles| {np.abs(poles_d)})")
+    est = np.linalg.eigvals((np.eye(4) - arr["kalman_gain"] @ arr["C"]) @ arr["Ad"])
+    if not np.all(np.abs(est) < 1):
+        raise DesignError("design report: the Kalman filter is not stable")
+    model = LinearModel(A=arr["A"], B=arr["B"], C=arr["C"], D=arr["D"].reshape(2, 1), input=kind)
+    K_c = arr["K_continuous"].reshape(1, 4)
+    return Design(model=model, dt=dt, Q=np.diag(arr["Q"]), R=R, K_c=K_c, K_d=K_d, Ad=arr["Ad"], Bd=arr["Bd"],
+                  G_d=arr["disturbance_input"].reshape(4, -1), Qn=arr["process_noise"], Rn=arr["measurement_noise"],
+                  L_pred=arr["kalman_predictor_gain"], K_f=arr["kalman_gain"], P=arr["kalman_covariance"],
+                  poles_c=np.linalg.eigvals(arr["A"] - arr["B"] @ K_c), poles_d=poles_d, estimator_poles=est)

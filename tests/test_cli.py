@@ -86,3 +86,13 @@ def test_firmware_sim_bad_bus_and_bad_params_exit_2():
         res = subprocess.run([sys.executable, "-m", "firmware_sim.cli", *args], capture_output=True, text=True,
                              timeout=60)
         assert res.returncode == 2 and msg in res.stderr and "Traceback" not in res.stderr
+
+
+def test_run_takes_a_frozen_design_and_refuses_one_for_another_rate(tmp_path):
+    f = tmp_path / "d.json"
+    f.write_text(run_hil("design", "--json").stdout)
+    res = run_hil("run", "--design", str(f), "--rate", "500", "-i", "virtual", "-c", "x", "--ignore-config")
+    assert res.returncode == 2 and "is for 1000 Hz" in res.stderr
+    f.write_text("{not json")
+    res = run_hil("run", "--design", str(f), "-i", "virtual", "-c", "x", "--ignore-config")
+    assert res.returncode == 2 and "cannot read design" in res.stderr and "Traceback" not in res.stderr

@@ -78,3 +78,19 @@ def test_report_is_plain_data_with_the_states_in_order():
     assert rep["states"] == ["theta", "theta_dot", "x", "x_dot"]
     assert len(rep["K_discrete"]) == 4 and len(rep["kalman_gain"]) == 4
     json.dumps(rep)
+
+
+def test_a_frozen_design_rebuilds_exactly_and_is_checked():
+    import json
+
+    d = design.make_design(params.load("default"), rate=200)
+    rep = json.loads(json.dumps(design.design_report(d)))
+    back = design.design_from_report(rep)
+    for name in ("Ad", "Bd", "K_d", "K_f", "P", "Qn", "Rn"):
+        np.testing.assert_allclose(getattr(back, name), getattr(d, name))
+    assert back.dt == d.dt and back.model.input == "voltage"
+    rep["K_discrete"] = [0.0, 0.0, 0.0, 0.0]  # no feedback: the upright pendulum is unstable
+    with pytest.raises(DesignError, match="not stable"):
+        design.design_from_report(rep)
+    with pytest.raises(DesignError, match="not a design report"):
+        design.design_from_report({"A": 1})
