@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (disturbances)")
     p.add_argument("--disturbance", type=_finite, default=0.0, help="random force on the cart, std [N]")
     p.add_argument("--json", action="store_true", help="print the final counters as JSON")
+    p.add_argument("--stall-gap", type=_positive, default=0.005, metavar="S",
+                   help="a gap over this between the rig's own clock reads is a stall of the simulating host: "
+                        "the simulated world pauses through it (default 0.005 s; raise it on a slow VM)")
     p.add_argument("--hold", choices=("off", "start", "always"), default="start",
                    help="a simulated assistant holds the pendulum at --theta0 until the driver is enabled: "
                         "'start' only at power-up (default), 'always' also after every disable (so a restarted "
@@ -89,7 +92,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cpus = tuple(int(c) for c in args.cpu.split(",")) if args.cpu else None
     try:
         with tuned(Tuning(timer_slack_ns=args.timer_slack_ns, fifo_priority=args.fifo, cpus=cpus)):
-            run_realtime(rig, clock, until=until, should_stop=lambda: bool(stop))
+            run_realtime(rig, clock, until=until, should_stop=lambda: bool(stop), max_gap=args.stall_gap)
     except TuningError as err:
         print(f"firmware-sim: error: {err}", file=sys.stderr)
         return 2

@@ -50,6 +50,11 @@ FAULTS: dict[str, tuple[dict[str, Any], str]] = {
     "foreign-command": ({"per_cycle": 1, "voltage": 5.0}, "a foreign node sends on the motor command ID"),
 }
 COMMON = {"start": 0.0, "duration": math.inf, "seed": 0}
+_RANGES: dict[str, tuple[float, float]] = {
+    "rate": (0.0, 1.0), "burst": (1, 10**6), "cycles": (0, 10**6), "delay": (0.0, 3600.0), "bits": (1, 64),
+    "counts": (-(2**23), 2**23 - 1), "samples": (1, 10**9), "id": (0, 0x7FF), "per_cycle": (0, 1000),
+    "voltage": (-30.0, 30.0),  # the MotorCommand's Voltage range in the DBC
+}
 
 
 @dataclass(frozen=True)
@@ -95,9 +100,9 @@ def make_fault(name: str, values: dict[str, Any]) -> Fault:
         if key not in allowed:
             raise ParamsError(f"fault {name}: unknown key {key!r}; keys: {', '.join([*allowed, *COMMON, 'at'])}")
     params = {k: _coerce(name, k, v, allowed[k]) for k, v in values.items()}
-    for key in ("rate",):
-        if key in params and not 0.0 <= params[key] <= 1.0:
-            raise ParamsError(f"fault {name}: rate must be within [0, 1], got {params[key]}")
+    for key, (lo, hi) in _RANGES.items():
+        if key in params and not (lo <= params[key] <= hi):  # also refuses NaN
+            raise ParamsError(f"fault {name}: {key} must be within [{lo:g}, {hi:g}], got {params[key]!r}")
     if params.get("crc", "break") not in ("break", "keep"):
         raise ParamsError(f"fault {name}: crc must be break or keep")
     if params.get("axis", "pend") not in ("pend", "cart"):

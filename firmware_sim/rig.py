@@ -178,13 +178,16 @@ class StallCompensatedClock:
 
 
 def run_realtime(rig: Rig, clock: Any, *, until: float | None = None, should_stop: Callable[[], bool] = lambda: False,
-                 rx_wait_max: float = 0.002, max_gap: float = 0.005) -> None:
+                 rx_wait_max: float | None = None, max_gap: float = 0.005) -> None:
     """The rig's own loop on a real bus: wake for each frame or the next due send, whichever is first.
 
     ``clock`` has ``now()``; waiting happens inside the bus's ``recv(timeout)``, never longer than
-    ``rx_wait_max``. The rig runs on a :class:`StallCompensatedClock` over ``clock`` (``max_gap``);
+    ``rx_wait_max`` (default ``max_gap / 2``, so an idle wait is never taken for a stall). The rig runs
+    on a :class:`StallCompensatedClock` over ``clock`` (``max_gap``);
     the stalls it paused through end up in ``rig.stalls``. ``until`` is on ``clock``.
     """
+    if rx_wait_max is None:
+        rx_wait_max = max_gap / 2
     comp = StallCompensatedClock(clock, max_gap=max_gap)
     comp.offset = clock.now() - rig.t  # continue from the rig's own time
     comp.stalls = rig.stalls

@@ -77,6 +77,40 @@ def _add_design_args(p: argparse.ArgumentParser, *, frozen: bool = False) -> Non
     p.add_argument("--r", type=_positive, default=None, help="R (default 0.1)")
 
 
+def add_tuning_arguments(p: argparse.ArgumentParser) -> None:
+    """Loop tuning options; the default is the best measured tuning (hil.loop.BEST_TUNING, docs/timing.md)."""
+    t = p.add_argument_group("loop tuning (default: the best measured; see docs/timing.md)")
+    t.add_argument("--no-tuning", action="store_true", help="plain sleeping, OS defaults")
+    t.add_argument("--spin-us", type=float, default=None, help="spin this long before each deadline [us]")
+    t.add_argument("--timer-slack-ns", type=int, default=None, help="timer slack [ns]")
+    t.add_argument("--fifo", type=int, default=None, metavar="PRIO", help="SCHED_FIFO priority 1-99 (needs root)")
+    t.add_argument("--cpu", default=None, metavar="N[,M]", help="pin the loop to these CPUs")
+
+
+def tuning_from_args(args: argparse.Namespace) -> Any:
+    """The :class:`hil.loop.Tuning` of :func:`add_tuning_arguments` options."""
+    import dataclasses
+
+    from hil.loop import BEST_TUNING, Tuning
+
+    t = Tuning() if args.no_tuning else BEST_TUNING
+    changes: dict[str, Any] = {}
+    if args.spin_us is not None:
+        changes["spin"] = max(0.0, args.spin_us) * 1e-6
+    if args.timer_slack_ns is not None:
+        changes["timer_slack_ns"] = args.timer_slack_ns if args.timer_slack_ns > 0 else None
+    if args.fifo is not None:
+        if not 1 <= args.fifo <= 99:
+            raise HilError(f"--fifo must be a priority 1-99, got {args.fifo}")
+        changes["fifo_priority"] = args.fifo
+    if args.cpu:
+        try:
+            changes["cpus"] = tuple(int(c) for c in args.cpu.split(","))
+        except ValueError:
+            raise HilError(f"--cpu expects CPU numbers like 1 or 0,1, got {args.cpu!r}") from None
+    return dataclasses.replace(t, **changes)
+
+
 def add_fault_arguments(p: argparse.ArgumentParser) -> None:
     """``--fault NAME[:k=v,...]`` (repeatable) and ``--faults FILE.toml``."""
     from firmware_sim.faults import FAULTS
@@ -136,6 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--trace", metavar="FILE", help="CAN trace (python-can logger; suffix .log/.asc/.blf)")
     r.add_argument("--telemetry", metavar="FILE.csv", help="per-cycle telemetry file")
     r.add_argument("--plot", metavar="FILE.png", help="plot the run")
+    add_tuning_arguments(r)
     r.add_argument("--recover", action="store_true",
                    help="after stale encoder data or a limit, safe-stop and wait: catch again when fresh data "
                         "and an upright pendulum come back (driver faults, bus errors and foreign senders stay "

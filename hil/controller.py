@@ -114,7 +114,10 @@ class Controller:
         self.in_catch_since: float | None = None
         self.gate = SampleGate(supervision.max_theta_rate, supervision.max_x_rate, supervision.theta_margin,
                                supervision.x_margin)
-        self.innovations = InnovationMonitor(block=max(10, round(supervision.stuck_window / design.dt)))
+        self.innovations = InnovationMonitor(block=max(10, round(supervision.stuck_window / design.dt)),
+                                             theta_count=supervision.theta_margin / 3,
+                                             x_count=supervision.x_margin / 3)
+        self._stuck = False
         self.last_good_time: float | None = None
         self.sample_ok = False
         self.gated = 0
@@ -204,12 +207,11 @@ class Controller:
                 self.balance_start = t
             return
         # BALANCING
+        if self._stuck:
+            self._fault(t, f"encoder stuck: {self.innovations.last_reason}")
+            return
         if self.sample_ok:
             theta, x = r.theta, r.x
-            if self.innovations.add(self.estimator.nis):
-                self._fault(t, f"encoder stuck: Kalman innovations froze (NIS std {self.innovations.last_std:.3g} "
-                               f"over {self.innovations.block} samples)")
-                return
         if abs(theta) > self.sup.theta_max:
             self._fault(t, f"angle limit: |theta| = {abs(theta):.3f} rad > {self.sup.theta_max} rad", "limit")
         elif abs(x) > self.sup.x_max:
@@ -241,6 +243,10 @@ class Controller:
         balancing, within the innovation gate of the filter's prediction.
         """
         t = r.sample_time if r.sample_time is not None else 0.0
+        if r.sample is not None and self.mode == Mode.BALANCING and self.estimator.initialised:
+            x_hat = self.estimator.state
+            self._stuck = self.innovations.add(r.theta, r.x, r.theta - x_hat[0], r.x - x_hat[2],
+                                               self.estimator.innovation_nis(r.theta, r.x))
         self.sample_ok = r.sample is not None and self._innovation_gate(r) and self.gate.accept(t, r.theta, r.x)
         if self.sample_ok:
             self.estimator.update(r.theta, r.x)

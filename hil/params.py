@@ -314,7 +314,11 @@ def load(spec: str | Path) -> RigParams:
     if spec_s in PRESETS:
         return validate(preset(spec_s))
     path = Path(spec_s)
-    if not path.exists():
+    try:
+        exists = path.exists()
+    except (OSError, ValueError):  # a name too long for the file system, a NUL byte
+        exists = False
+    if not exists:
         raise ParamsError(f"{spec_s!r} is neither a preset ({', '.join(PRESETS)}) nor an existing file")
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))

@@ -3,7 +3,8 @@ a command into a frame. The controller never sees a byte; this module never sees
 
 Every received frame is counted under one key of ``rx``: ``EncoderSample``, ``DriverStatus``,
 ``Heartbeat*``, ``foreign_command`` (a MotorCommand on our ID that we did not send), ``stale_sample``
-(a repeated or backwards sample counter), or the codec's drop reasons (``unknown_id``, ``bad_length``,
+(a repeated or late sample counter: duplicated, reordered), ``counter_jump`` (a counter too far ahead:
+corrupted, or a restarted node), or the codec's drop reasons (``unknown_id``, ``bad_length``,
 ``bad_crc``, ``bad_value``, ``error_frame``, ``remote``, ``extended``).
 """
 

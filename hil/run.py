@@ -11,10 +11,11 @@ from typing import Any
 import can
 
 from hil.bus import FrameIO, bus_from_args, filter_ids, id_filters, wall_offset
+from hil.cli import tuning_from_args
 from hil.control_node import ControlNode
 from hil.controller import Controller, Mode, Supervision
 from hil.design import Design
-from hil.loop import LoopTiming, RealClock, run_fixed_rate
+from hil.loop import LoopTiming, Tuning, run_fixed_rate, tuned
 from hil.params import RigParams
 from hil.protocol import default_codec
 from hil.rig_io import RigInterface
@@ -63,7 +64,8 @@ def run_controller(p: RigParams, design: Design, args: argparse.Namespace, *,
                    should_stop: Callable[[], bool]) -> tuple[dict[str, Any], ControlNode]:
     """Open the bus, run the control loop until the duration, a fault or ``should_stop``; always safe-stop."""
     codec = default_codec()
-    clock = RealClock()
+    tuning = tuning_from_args(args) if hasattr(args, "no_tuning") else Tuning()
+    clock = tuning.clock()
     filters = controller_filters()
     bus = bus_from_args(args, can_filters=filters)
     logger = can.Logger(args.trace) if getattr(args, "trace", None) else None
@@ -80,7 +82,8 @@ def run_controller(p: RigParams, design: Design, args: argparse.Namespace, *,
 
     timing = LoopTiming(capacity=0, period=period)
     try:
-        timing = run_fixed_rate(clock, period, cycle, duration=args.duration, should_stop=should_stop)
+        with tuned(tuning):
+            timing = run_fixed_rate(clock, period, cycle, duration=args.duration, should_stop=should_stop)
     finally:
         node.safe_stop(clock.now(), "end of run")
         if logger is not None:
