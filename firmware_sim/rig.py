@@ -45,7 +45,9 @@ class Rig:
         self.faults = FaultyIO(io, faults, now=lambda: self.plant.s.t, seed=seed, codec=self.codec,
                                encoder_period=1.0 / p.encoders.rate) if faults else None
         self.io = self.faults or io
-        self.plant = Plant(p, theta0=theta0, x0=x0)
+        # four RK4 substeps per encoder period (0.25 ms at 1 kHz), at most 2 ms (plenty for poles of tens
+        # of rad/s; the armature current is integrated exactly over each substep in any case)
+        self.plant = Plant(p, theta0=theta0, x0=x0, max_step=min(2e-3, 0.25 / p.encoders.rate))
         self.plant.s.t = t0
         self.driver = MotorDriver(p.driver)
         self.encoder_node = EncoderNode(self.io, self.codec, p.encoders)

@@ -30,6 +30,8 @@ import uuid
 from collections.abc import Callable
 from typing import Any
 
+from hil.loop import phase_lock
+
 DEFAULT_CHANNEL = "239.74.163.2"
 
 
@@ -43,25 +45,6 @@ def default_case() -> dict[str, Any]:
         "openblas1": False, "cyclictest": True, "interface": None, "channel": None, "params": "default",
         "overrides": [], "theta0": 0.05, "slow_every": 0, "slow_periods": 0.0, "label": "",
     }
-
-
-def phase_lock(source: Callable[[], float | None], period: float, lead: float, *, gain: float = 0.5,
-               max_step: float = 10e-6) -> Callable[[int, float], float]:
-    """A ``phase`` hook for :func:`hil.loop.run_fixed_rate`: keep each deadline ``lead`` [s] after a frame.
-
-    ``source()`` gives the arrival time [s] of the newest encoder frame (None before the first). The
-    error, wrapped into a half period either way, is corrected by ``gain`` per cycle, at most
-    ``max_step`` [s] per cycle, so one late frame barely moves the schedule.
-    """
-
-    def shift(k: int, deadline: float) -> float:
-        a = source()
-        if a is None:
-            return 0.0
-        e = (deadline - a - lead + period / 2) % period - period / 2
-        return max(-max_step, min(max_step, -gain * e))
-
-    return shift
 
 
 def _isolated_netns() -> tuple[bool, list[str]]:

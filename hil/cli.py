@@ -85,6 +85,9 @@ def add_tuning_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--timer-slack-ns", type=int, default=None, help="timer slack [ns]")
     t.add_argument("--fifo", type=int, default=None, metavar="PRIO", help="SCHED_FIFO priority 1-99 (needs root)")
     t.add_argument("--cpu", default=None, metavar="N[,M]", help="pin the loop to these CPUs")
+    t.add_argument("--lead-us", type=float, default=100.0,
+                   help="lock the cycle's phase this long after the encoder frame's arrival [us] (default 100; "
+                        "negative: free-running deadlines, the sample then waits up to a period)")
 
 
 def tuning_from_args(args: argparse.Namespace) -> Any:

@@ -300,3 +300,22 @@ def tuned(t: Tuning) -> Iterator[Tuning]:
                 fn()
             except OSError:
                 pass
+
+
+def phase_lock(source: Callable[[], float | None], period: float, lead: float, *, gain: float = 0.5,
+               max_step: float = 10e-6) -> Callable[[int, float], float]:
+    """A ``phase`` hook for :func:`hil.loop.run_fixed_rate`: keep each deadline ``lead`` [s] after a frame.
+
+    ``source()`` gives the arrival time [s] of the newest encoder frame (None before the first). The
+    error, wrapped into a half period either way, is corrected by ``gain`` per cycle, at most
+    ``max_step`` [s] per cycle, so one late frame barely moves the schedule.
+    """
+
+    def shift(k: int, deadline: float) -> float:
+        a = source()
+        if a is None:
+            return 0.0
+        e = (deadline - a - lead + period / 2) % period - period / 2
+        return max(-max_step, min(max_step, -gain * e))
+
+    return shift

@@ -15,7 +15,7 @@ from hil.cli import tuning_from_args
 from hil.control_node import ControlNode
 from hil.controller import Controller, Mode, Supervision
 from hil.design import Design
-from hil.loop import LoopTiming, Tuning, run_fixed_rate, tuned
+from hil.loop import LoopTiming, Tuning, phase_lock, run_fixed_rate, tuned
 from hil.params import RigParams
 from hil.protocol import default_codec
 from hil.rig_io import RigInterface
@@ -82,8 +82,12 @@ def run_controller(p: RigParams, design: Design, args: argparse.Namespace, *,
 
     timing = LoopTiming(capacity=0, period=period)
     try:
+        lead = getattr(args, "lead_us", None)
+        lock = None if lead is None or lead < 0 else phase_lock(lambda: node.rig.last_sample_time, period,
+                                                                  lead * 1e-6)
         with tuned(tuning):
-            timing = run_fixed_rate(clock, period, cycle, duration=args.duration, should_stop=should_stop)
+            timing = run_fixed_rate(clock, period, cycle, duration=args.duration, should_stop=should_stop,
+                                    phase=lock, prealloc=tuning.prealloc)
     finally:
         node.safe_stop(clock.now(), "end of run")
         if logger is not None:

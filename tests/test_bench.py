@@ -19,7 +19,6 @@ from hil.bench_load import (
     parse_cyclictest,
     worst_frame_bits,
 )
-from hil.bench_run import phase_lock
 from hil.bench_stats import (
     check_thresholds,
     dist_us,
@@ -29,7 +28,7 @@ from hil.bench_stats import (
     loop_stats,
     pair_first,
 )
-from hil.loop import SimClock, run_fixed_rate
+from hil.loop import SimClock, phase_lock, run_fixed_rate
 
 P = 1e-3
 
