@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import functools
+import os
+from pathlib import Path
 
 import pytest
 
@@ -24,3 +26,27 @@ def default_params() -> params.RigParams:
 @pytest.fixture
 def seed001() -> params.RigParams:
     return params.load("seed-001")
+
+
+def _vcan_up(channel: str = "vcan0") -> bool:
+    net = Path("/sys/class/net", channel)
+    try:
+        return int((net / "type").read_text()) == 280 and bool(int((net / "flags").read_text(), 16) & 1)
+    except (OSError, ValueError):
+        return False
+
+
+# Without vcan here (and outside the CAN VM) the SocketCAN suite runs in the VM, delegated by
+# tests/test_socketcan_suite.py; its own tests are then left out of this session rather than skipped.
+SOCKETCAN_DELEGATED = os.environ.get("PENDULUM_HIL_IN_VM") != "1" and not _vcan_up()
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Leave tests/socketcan out of a session that delegates it to the VM."""
+    if not SOCKETCAN_DELEGATED or not any(i.path.name == "test_socketcan_suite.py" for i in items):
+        return
+    socketcan_dir = Path(__file__).parent / "socketcan"
+    delegated = [i for i in items if socketcan_dir in i.path.parents]
+    if delegated:
+        config.hook.pytest_deselected(items=delegated)
+        items[:] = [i for i in items if i not in delegated]
