@@ -40,6 +40,7 @@ class ControlNode:
         r = self.rig.read(t)
         c1 = timer()
         ctl = self.ctl
+        ctl.catch_up(t, dt)
         ctl.estimate(r)
         ctl.supervise(t, r)
         c2 = timer()

@@ -66,7 +66,7 @@ class Supervision:
     theta_margin: float = 0.01
     x_margin: float = 0.001
     stuck_window: float = 0.1
-    innovation_gate: float = 100.0
+    innovation_gate: float = 10.0  # innovation standard deviations
     max_gated_in_row: int = 3
 
     @classmethod
@@ -221,15 +221,23 @@ class Controller:
             self._fault(t, "motor driver reports " + ("a fault" if r.status.fault_latched else "a watchdog trip"))
 
     def _innovation_gate(self, r: Reading) -> bool:
-        """False for a sample far outside the filter's prediction (NIS over the gate) once it runs.
+        """False for a sample far outside the filter's prediction once it runs.
 
-        Only ``max_gated_in_row`` in a row: a real disturbance keeps disagreeing and is then believed.
+        Far outside, per axis: beyond ``innovation_gate`` innovation standard deviations plus the motion
+        the estimate makes in one period plus ``theta_margin``/``x_margin``. The period of motion is the
+        timing allowance: on a real clock a sample can be a period older or newer than the prediction
+        (at 0.5 m/s that is 0.5 mm, thousands of the quantisation-level sigmas). Only
+        ``max_gated_in_row`` in a row: a real disturbance keeps disagreeing and is then believed.
         """
         running = self.mode == Mode.BALANCING or (self.mode == Mode.ARMED and self.in_catch_since is not None)
         if not running or not self.estimator.initialised:
             return True
-        if self.estimator.innovation_nis(r.theta, r.x) > self.sup.innovation_gate and \
-                self._gated_in_row < self.sup.max_gated_in_row:
+        th, th_dot, x, x_dot = self.estimator.state
+        s_th, s_x = self.estimator.innovation_sigma()
+        k, dt, sup = self.sup.innovation_gate, self.design.dt, self.sup
+        far = abs(r.theta - th) > k * s_th + abs(th_dot) * dt + sup.theta_margin or \
+            abs(r.x - x) > k * s_x + abs(x_dot) * dt + sup.x_margin
+        if far and self._gated_in_row < self.sup.max_gated_in_row:
             self._gated_in_row += 1
             self.gated += 1
             return False
@@ -271,6 +279,21 @@ class Controller:
     def finish(self) -> None:
         """Time update of the estimator with the input that was applied."""
         self.estimator.predict(self.u)
+
+    def catch_up(self, t: float, dt: float, max_steps: int = 50) -> int:
+        """Predict through the periods a late cycle missed (the driver held the last command through them).
+
+        The filter steps one period per cycle; when the loop skipped deadlines, ``t`` is several periods
+        after the last cycle and the prediction must cover them, or every sample looks far off and is
+        gated away. Returns the extra steps taken (at most ``max_steps``; longer gaps are stale data).
+        """
+        last, self._last_t = getattr(self, "_last_t", None), t
+        if last is None or not self.estimator.initialised:
+            return 0
+        steps = min(max_steps, round((t - last) / dt) - 1)
+        for _ in range(max(0, steps)):
+            self.estimator.predict(self.u)
+        return max(0, steps)
 
     def update(self, t: float, dt: float, r: Reading) -> Command:
         """The whole cycle at time t [s] with period dt [s]: estimate, supervise, control, predict."""

@@ -35,7 +35,9 @@ class StateEstimator:
         self.kf = kf
         self.steady_allowed = steady
         C, P, R = design.model.C, design.P, design.Rn
-        self._S_inv = np.linalg.inv(C @ P @ C.T + R).tolist()  # steady innovation covariance, inverted
+        S = C @ P @ C.T + R  # steady innovation covariance
+        self._S_inv = np.linalg.inv(S).tolist()
+        self._S_sigma = (float(np.sqrt(S[0, 0])), float(np.sqrt(S[1, 1])))
         # initial uncertainty: the measured states to their noise, the velocities to 1 rad/s and 0.5 m/s
         self._P0 = np.diag([design.Rn[0, 0], 1.0, design.Rn[1, 1], 0.25])
         self._P_ss = design.P.copy()
@@ -87,6 +89,14 @@ class StateEstimator:
             H = self.kf.H
             S_inv = np.linalg.inv(H @ self.kf.P @ H.T + self.kf.R).tolist()
         return S_inv[0][0] * y0 * y0 + 2.0 * S_inv[0][1] * y0 * y1 + S_inv[1][1] * y1 * y1
+
+    def innovation_sigma(self) -> tuple[float, float]:
+        """Standard deviations [rad, m] of the theta and x innovations (steady S, or from the present P)."""
+        if self.steady:
+            return self._S_sigma
+        H = self.kf.H
+        S = H @ self.kf.P @ H.T + self.kf.R
+        return float(np.sqrt(S[0, 0])), float(np.sqrt(S[1, 1]))
 
     def skip_update(self) -> None:
         """No sample this cycle: the estimate stays the prediction."""
