@@ -44,8 +44,10 @@ def test_hil_run_balances_the_rig_on_a_bus_and_leaves_the_motor_off():
     ch = f"run-{uuid.uuid4().hex}"
     stop = threading.Event()
     holder, io, th = start_rig(ch, stop)
+    # --no-tuning: the spin of the default tuning is for a controller alone on its core, not one sharing
+    # the GIL with the rig's thread as here
     args = build_parser().parse_args(["run", "-i", "virtual", "-c", ch, "--ignore-config", "--duration", "2",
-                                      "--rate", "200"])
+                                      "--rate", "200", "--no-tuning"])
     try:
         summary, node = run_controller(P, cached_design("default", rate=200.0), args, should_stop=lambda: False)
         time.sleep(0.1)  # the rig takes the last frames
@@ -55,8 +57,8 @@ def test_hil_run_balances_the_rig_on_a_bus_and_leaves_the_motor_off():
         io.shutdown()
     assert node.ctl.balance_start is not None
     assert 0 < summary["sample_age_us"]["p50"] < 5000  # the frame's bus stamp is before its use, by < 1 period
-    assert summary["frames"]["received"]["EncoderSample"] > 300  # 1 kHz for ~1.5 s; a starved rig thread sends fewer
-    assert summary["frames"]["sent"]["MotorCommand"] >= 300
+    assert summary["frames"]["received"]["EncoderSample"] >= summary["cycles"] // 2
+    assert summary["frames"]["sent"]["MotorCommand"] == summary["cycles"] + 3  # one a cycle, then the safe stop
     if summary["final_mode"] == "stopped":  # unless a VM stall starved it, it ran to the end balanced
         assert summary["balanced"] and abs(summary["final_theta_rad"]) < 0.05
     else:

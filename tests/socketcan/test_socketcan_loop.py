@@ -281,11 +281,15 @@ def test_killing_the_controller_trips_the_rig_watchdog_to_zero_volts(rig_first: 
     before = [rec for f, rec in status if f.t < trip_f.t]
     assert before and all(s.enabled for s in before), "the driver held the last command until the watchdog"
     assert trip.applied_voltage == 0.0 and not trip.enabled
-    # The rig's time is its DriverStatus period (10 ms), whatever the VM does to wall-clock time: the trip
-    # comes WATCHDOG_S of rig time after the last command, give or take a status period.
+    # The rig's clock is wall time less the host pauses it sat out (over --stall-gap, 50 ms): never ahead of
+    # the wall clock. So the trip comes at least WATCHDOG_S of wall time after the last command (it did not
+    # fire early), and its status frames -- one per 10 ms of rig time, fewer where a pause made the node
+    # skip a period rather than burst -- stay within a few periods of WATCHDOG_S of rig time.
+    delay = trip_f.t - last_cmd.t
+    assert delay >= WATCHDOG_S - STATUS_PERIOD_S, f"the watchdog tripped {delay:.3f} s after the last command"
     periods = len(before)
     expected = WATCHDOG_S / STATUS_PERIOD_S
-    assert expected - 2 <= periods <= expected + 2, f"trip after {periods} status periods, {expected:g} expected"
+    assert expected - 8 <= periods <= expected + 2, f"trip after {periods} status periods, {expected:g} expected"
     gap = trip_f.t - last_cmd.t
     assert WATCHDOG_S - 0.005 <= gap <= 10 * WATCHDOG_S, f"trip {gap * 1e3:.0f} ms after the last command"
     tripped = [rec for f, rec in status if trip_f.t <= f.t < rearmed_at]
