@@ -40,24 +40,22 @@ def _floats(n: int) -> Callable[[str], tuple[float, ...]]:
     return parse
 
 
-def _positive(text: str) -> float:
+def _number(text: str, *, positive: bool) -> float:
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    if not math.isfinite(v) or (positive and v <= 0):
+        raise argparse.ArgumentTypeError(f"expected a {'positive' if positive else 'finite'} number, got {text!r}")
     return v
+
+
+def _positive(text: str) -> float:
+    return _number(text, positive=True)
 
 
 def _finite(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return v
+    return _number(text, positive=False)
 
 
 def _add_params_args(p: argparse.ArgumentParser) -> None:
