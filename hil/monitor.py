@@ -65,7 +65,7 @@ class InnovationMonitor:
     block: int
     theta_count: float
     x_count: float
-    moving_counts: float = 4.0
+    moving_counts: float = 2.0
     min_std: float = 0.05
     n: int = 0
     last_reason: str = ""
