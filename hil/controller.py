@@ -122,6 +122,7 @@ class Controller:
         self.sample_ok = False
         self.gated = 0
         self._gated_in_row = 0
+        self._last_t: float | None = None  # the last cycle's time (catch_up)
 
     # -- transitions -----------------------------------------------------------------------------
     def arm(self) -> None:
@@ -287,7 +288,7 @@ class Controller:
         after the last cycle and the prediction must cover them, or every sample looks far off and is
         gated away. Returns the extra steps taken (at most ``max_steps``; longer gaps are stale data).
         """
-        last, self._last_t = getattr(self, "_last_t", None), t
+        last, self._last_t = self._last_t, t
         if last is None or not self.estimator.initialised:
             return 0
         steps = min(max_steps, round((t - last) / dt) - 1)
