@@ -41,7 +41,7 @@ class ControlNode:
         c1 = timer()
         ctl = self.ctl
         ctl.catch_up(t, dt)
-        ctl.estimate(r)
+        ctl.estimate(r, t + (c1 - c0))
         ctl.supervise(t, r)
         c2 = timer()
         cmd = ctl.control()

@@ -123,6 +123,8 @@ class Controller:
         self.gated = 0
         self._gated_in_row = 0
         self._last_t: float | None = None  # the last cycle's time (catch_up)
+        self._prev_cycle_t: float | None = None  # the last cycle's time (supervise)
+        self._resync = False  # set by catch_up: take the next sample without the innovation gate
 
     # -- transitions -----------------------------------------------------------------------------
     def arm(self) -> None:
@@ -181,7 +183,14 @@ class Controller:
             return
         # stale: no new sample for stale_time AND for stale_cycles cycles actually run. The second
         # condition keeps a stall of this process (cycles not run) from passing for a dead encoder.
-        self.cycles_without_sample = 0 if self.sample_ok else self.cycles_without_sample + 1
+        # a cycle counts as waited for a sample only if it came at least half a period after the last one:
+        # cycles a late loop runs back to back to catch up gave the sender no time to send
+        waited = self._prev_cycle_t is None or t - self._prev_cycle_t >= 0.5 * self.design.dt
+        self._prev_cycle_t = t
+        if self.sample_ok:
+            self.cycles_without_sample = 0
+        elif waited:
+            self.cycles_without_sample += 1
         fresh = self.last_good_time is not None and (
             t - self.last_good_time <= self.sup.stale_time or self.cycles_without_sample < self.sup.stale_cycles)
         if self.mode == Mode.IDLE:
@@ -221,7 +230,7 @@ class Controller:
                 self.balance_start is not None and r.status_time is not None and r.status_time > self.balance_start:
             self._fault(t, "motor driver reports " + ("a fault" if r.status.fault_latched else "a watchdog trip"))
 
-    def _innovation_gate(self, r: Reading) -> bool:
+    def _innovation_gate(self, r: Reading, now: float | None) -> bool:
         """False for a sample far outside the filter's prediction once it runs.
 
         Far outside, per axis: beyond ``innovation_gate`` innovation standard deviations plus the motion
@@ -231,13 +240,19 @@ class Controller:
         ``max_gated_in_row`` in a row: a real disturbance keeps disagreeing and is then believed.
         """
         running = self.mode == Mode.BALANCING or (self.mode == Mode.ARMED and self.in_catch_since is not None)
+        if self._resync and r.sample is not None:
+            self._resync = False
+            return True
         if not running or not self.estimator.initialised:
             return True
         th, th_dot, x, x_dot = self.estimator.state
         s_th, s_x = self.estimator.innovation_sigma()
-        k, dt, sup = self.sup.innovation_gate, self.design.dt, self.sup
-        far = abs(r.theta - th) > k * s_th + abs(th_dot) * dt + sup.theta_margin or \
-            abs(r.x - x) > k * s_x + abs(x_dot) * dt + sup.x_margin
+        k, sup = self.sup.innovation_gate, self.sup
+        # timing allowance: a period, plus the sample's age (a frame queued through a stall of this process
+        # measures the state of then, not of the prediction's now)
+        lag = self.design.dt + (max(0.0, now - r.sample_time) if now is not None and r.sample_time is not None else 0)
+        far = abs(r.theta - th) > k * s_th + abs(th_dot) * lag + sup.theta_margin or \
+            abs(r.x - x) > k * s_x + abs(x_dot) * lag + sup.x_margin
         if far and self._gated_in_row < self.sup.max_gated_in_row:
             self._gated_in_row += 1
             self.gated += 1
@@ -245,7 +260,7 @@ class Controller:
         self._gated_in_row = 0
         return True
 
-    def estimate(self, r: Reading) -> None:
+    def estimate(self, r: Reading, now: float | None = None) -> None:
         """Kalman update with a new plausible sample; a missing or implausible one is a predict-only step.
 
         Plausible: within the physics bound of the last accepted sample (:class:`SampleGate`) and, while
@@ -256,7 +271,7 @@ class Controller:
             x_hat = self.estimator.state
             self._stuck = self.innovations.add(r.theta, r.x, r.theta - x_hat[0], r.x - x_hat[2],
                                                self.estimator.innovation_nis(r.theta, r.x))
-        self.sample_ok = r.sample is not None and self._innovation_gate(r) and self.gate.accept(t, r.theta, r.x)
+        self.sample_ok = r.sample is not None and self._innovation_gate(r, now) and self.gate.accept(t, r.theta, r.x)
         if self.sample_ok:
             self.estimator.update(r.theta, r.x)
             self.last_sample_ref = r.sample.counter
@@ -294,11 +309,15 @@ class Controller:
         steps = min(max_steps, round((t - last) / dt) - 1)
         for _ in range(max(0, steps)):
             self.estimator.predict(self.u)
+        if steps > 0:
+            # after missed periods the prediction is the least sure it gets (and a simulated rig may have
+            # paused through the same stall): the next sample is not innovation-gated, only plausibility-checked
+            self._resync = True
         return max(0, steps)
 
     def update(self, t: float, dt: float, r: Reading) -> Command:
         """The whole cycle at time t [s] with period dt [s]: estimate, supervise, control, predict."""
-        self.estimate(r)
+        self.estimate(r, t)
         self.supervise(t, r)
         cmd = self.control()
         self.finish()

@@ -54,10 +54,17 @@ class RealClock:
         self.now = time.perf_counter  # CLOCK_MONOTONIC on Linux; bound for speed
 
     def sleep_until(self, t: float) -> None:
-        """Sleep to ``t - spin``, then spin to ``t``."""
+        """Sleep to ``t - spin``, then spin to ``t``.
+
+        A deadline already past still yields the GIL once (``sleep(0)``): a loop catching up after a
+        stall must not run its cycles back to back while another thread of the process (an in-process
+        rig) waits to run.
+        """
         remaining = t - self.now() - self.spin
         if remaining > 0:
             time.sleep(remaining)
+        elif self.yield_gil:
+            time.sleep(0)
         if self.spin > 0:
             now = self.now
             if self.yield_gil:
