@@ -287,10 +287,7 @@ class FaultyIO:
             k = rng.randrange(payload_bits)
             b[k // 8] ^= 1 << (k % 8)
         if keep_crc:
-            mc = self.codec._by_id[self.encoder_id]
-            word = int.from_bytes(bytes(b), "little")
-            word = (word & mc.crc_clear) | (mc.crc_of(word) << mc.crc.start)
-            b = bytearray(word.to_bytes(8, "little"))
+            b = bytearray(self.codec.reseal(self.encoder_id, bytes(b)))
             self.injected["corrupted_encoder_crc_kept"] += 1
         else:
             self.injected["corrupted_encoder_crc_broken"] += 1

@@ -176,6 +176,7 @@ class FrameIO:
         self.bus = bus
         self.accept_ids = accept_ids
         self._sent_recently: deque[tuple[int, bytes]] = deque(maxlen=16)
+        self._sent_ids: set[int] = set()  # only frames on these IDs can be our own echoes
         self.stats: Counter[str] = Counter()
         self.last_error: str | None = None
         self._time_source = time_source
@@ -193,6 +194,7 @@ class FrameIO:
             return False
         self.stats["tx"] += 1
         self._sent_recently.append((arbitration_id, bytes(data)))
+        self._sent_ids.add(arbitration_id)
         if self.listener is not None:
             msg.timestamp = self._time_source() if self._time_source is not None else msg.timestamp
             msg.is_rx = False
@@ -230,7 +232,8 @@ class FrameIO:
             if not msg.is_error_frame:
                 if self.accept_ids is not None and msg.arbitration_id not in self.accept_ids:
                     self.stats["rx_filtered"] += 1
-                elif self._sent_recently and (msg.arbitration_id, bytes(msg.data)) in self._sent_recently:
+                elif msg.arbitration_id in self._sent_ids and \
+                        (msg.arbitration_id, bytes(msg.data)) in self._sent_recently:
                     self.stats["rx_own_echo"] += 1
                 else:
                     break

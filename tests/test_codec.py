@@ -126,3 +126,13 @@ def test_the_dbc_documents_ids_periods_and_units():
         assert m.comment and m.cycle_time, m.name
     assert db.get_message_by_name("MotorCommand").get_signal_by_name("Voltage").unit == "V"
     assert codec.period("EncoderSample") == 0.001 and codec.period("DriverStatus") == 0.01
+
+
+@given(encoder_samples, st.integers(0, 55))
+def test_reseal_makes_an_altered_frame_pass_the_crc_again(rec, bit):
+    arb, data = codec.encode(rec)
+    altered = bytearray(data)
+    altered[bit // 8] ^= 1 << (bit % 8)  # a payload bit, not the CRC byte
+    resealed = codec.reseal(arb, bytes(altered))
+    assert resealed[:7] == bytes(altered[:7])
+    codec.decode(arb, resealed)  # no ProtocolError: the CRC holds

@@ -257,6 +257,15 @@ class Codec:
         mc = self._codec_for(rec)
         return mc.frame_id, mc.encode(rec)
 
+    def reseal(self, arbitration_id: int, data: bytes) -> bytes:
+        """``data`` with its CRC field recomputed (a frame altered on purpose that must still pass the CRC)."""
+        mc = self._by_id[arbitration_id]
+        if mc.crc is None:
+            return bytes(data)
+        word = int.from_bytes(data, "little")
+        word = (word & mc.crc_clear) | (mc.crc_of(word) << mc.crc.start)
+        return word.to_bytes(mc.length, "little")
+
     def classify(self, frame: object) -> tuple[Record | None, str]:
         """(record, ``ok``) for a frame of ours, else (None, why it is dropped).
 
