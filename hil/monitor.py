@@ -55,10 +55,12 @@ class InnovationMonitor:
 
     - the measurement did not change by a single count on either axis while the innovation moved by more
       than ``moving_counts`` counts: the filter predicts motion the encoder does not show; or
-    - the NIS did not vary (standard deviation below ``min_std``): filter and controller have settled on a
-      frozen reading.
+    - the measurement did not change by a single count on either axis and the NIS did not vary either
+      (standard deviation below ``min_std``): filter and controller have settled on a frozen reading.
 
-    A working encoder on a balancing pendulum changes its counts every few milliseconds, and when it does
+    Both need counts frozen on both axes: a well-predicted motion also gives a near-constant NIS (a slow loop
+    with a long pendulum at rest and a cart creeping back to the centre, counts changing every sample). A
+    working encoder on a balancing pendulum changes its counts every few milliseconds, and when it does
     not, the prediction does not move by more than a count or so either.
     """
 
@@ -103,7 +105,7 @@ class InnovationMonitor:
             self.last_reason = (f"the counts did not change in {n} samples while the prediction moved "
                                 f"{moved:.0f} counts")
             return True
-        if std < self.min_std:
-            self.last_reason = f"the innovations froze (NIS std {std:.3g} over {n} samples)"
+        if frozen and std < self.min_std:
+            self.last_reason = f"the counts and the innovations froze (NIS std {std:.3g} over {n} samples)"
             return True
         return False
