@@ -29,6 +29,7 @@ from socketcan_harness import (
     MARKER_ID,
     RATE_HZ,
     RIG_IDS,
+    RIG_STALL_GAP_S,
     STALE_TIME_S,
     UNRELATED_ID,
     WATCHDOG_S,
@@ -281,15 +282,20 @@ def test_killing_the_controller_trips_the_rig_watchdog_to_zero_volts(rig_first: 
     before = [rec for f, rec in status if f.t < trip_f.t]
     assert before and all(s.enabled for s in before), "the driver held the last command until the watchdog"
     assert trip.applied_voltage == 0.0 and not trip.enabled
-    # The rig's clock is wall time less the host pauses it sat out (over --stall-gap, 50 ms): never ahead of
-    # the wall clock. So the trip comes at least WATCHDOG_S of wall time after the last command (it did not
-    # fire early), and its status frames -- one per 10 ms of rig time, fewer where a pause made the node
-    # skip a period rather than burst -- stay within a few periods of WATCHDOG_S of rig time.
+    # The rig's clock is wall time less the host pauses it sat out (the part of each over --stall-gap, 50 ms):
+    # never ahead of the wall clock. So the trip comes at least WATCHDOG_S of wall time after the last
+    # command (it did not fire early); and the wall time less the most the rig's clock can have skipped in
+    # the gaps between its status frames is at most a few periods over WATCHDOG_S (it did not fire late).
+    # Its status frames come one per 10 ms of rig time (fewer where a pause made the node skip periods
+    # rather than burst), so there are never more than WATCHDOG_S of them.
     delay = trip_f.t - last_cmd.t
     assert delay >= WATCHDOG_S - STATUS_PERIOD_S, f"the watchdog tripped {delay:.3f} s after the last command"
-    periods = len(before)
+    times = [last_cmd.t] + [f.t for f, _ in status if f.t <= trip_f.t]
+    paused = sum(max(0.0, b - a - RIG_STALL_GAP_S) for a, b in itertools.pairwise(times))
+    assert delay - paused <= WATCHDOG_S + 3 * STATUS_PERIOD_S, \
+        f"tripped {delay * 1e3:.0f} ms after the last command, of which the rig sat out at most {paused * 1e3:.0f}"
     expected = WATCHDOG_S / STATUS_PERIOD_S
-    assert expected - 8 <= periods <= expected + 2, f"trip after {periods} status periods, {expected:g} expected"
+    assert len(before) <= expected + 2, f"trip after {len(before)} status periods, {expected:g} expected"
     gap = trip_f.t - last_cmd.t
     assert WATCHDOG_S - 0.005 <= gap <= 10 * WATCHDOG_S, f"trip {gap * 1e3:.0f} ms after the last command"
     tripped = [rec for f, rec in status if trip_f.t <= f.t < rearmed_at]
