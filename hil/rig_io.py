@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from hil.bus import FrameIO, describe_error_frame
 from hil.params import Encoders
 from hil.protocol import (
+    DROP_REASONS,
     Codec,
     DriverStatus,
     EncoderSample,
@@ -25,6 +26,9 @@ from hil.protocol import (
     RollingCounter,
     next_counter,
 )
+
+# The ``rx`` keys of frames the controller dropped: the codec's reasons and the counter and command checks.
+DROPPED = (*DROP_REASONS, "stale_sample", "counter_jump", "foreign_command")
 
 
 def wrap_angle(theta: float) -> float:

@@ -32,7 +32,7 @@ from hil.design import Design
 from hil.loop import LoopTiming, RealClock, SimClock, run_fixed_rate
 from hil.params import RigParams
 from hil.protocol import default_codec
-from hil.rig_io import RigInterface, wrap_angle
+from hil.rig_io import DROPPED, RigInterface, wrap_angle
 from hil.telemetry import percentiles_us, settle_time
 
 SETTLE_BAND = math.radians(0.5)
@@ -183,9 +183,7 @@ def frame_counts(node: ControlNode, rig: Rig) -> dict[str, Any]:
     """Frames sent, received and dropped per kind, on both sides."""
     rig_stats = rig.stats()
     rx = dict(node.rig.rx)
-    dropped_ctl = {k: v for k, v in rx.items() if k in (
-        "unknown_id", "bad_length", "bad_crc", "bad_value", "error_frame", "remote", "extended", "stale_sample",
-        "counter_jump", "foreign_command")}
+    dropped_ctl = {k: v for k, v in rx.items() if k in DROPPED}
     if node.ctl.gate.rejected:
         dropped_ctl["implausible"] = node.ctl.gate.rejected
     if node.ctl.gated:

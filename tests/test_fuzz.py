@@ -26,8 +26,8 @@ from firmware_sim.nodes import DriverNode
 from hil import params
 from hil.bus import FrameIO, open_bus
 from hil.errors import ParamsError
-from hil.protocol import EncoderSample, Heartbeat, MotorCommand, NodeState, default_codec
-from hil.rig_io import RigInterface
+from hil.protocol import DROP_REASONS, EncoderSample, Heartbeat, MotorCommand, NodeState, default_codec
+from hil.rig_io import DROPPED, RigInterface
 from hil.sim import SimConfig, run_sim
 
 from .conftest import cached_design
@@ -98,6 +98,18 @@ def test_the_driver_node_counts_every_frame_once_and_never_exceeds_its_limit(fra
     assert sum(node.stats.values()) == len(frames)
     assert node.stats["ok"] + node.stats["bad_counter_repeat"] + node.stats["bad_counter_late"] + \
         node.stats["bad_counter_jump"] == sum(isinstance(CODEC.classify(f)[0], MotorCommand) for f in frames)
+
+
+@FUZZ
+@given(any_frames)
+def test_the_codec_drops_a_frame_only_for_a_listed_reason(frame: can.Message):
+    rec, reason = CODEC.classify(frame)
+    assert (rec is not None and reason == "ok") or (rec is None and reason in DROP_REASONS)
+
+
+def test_the_summary_reports_every_controller_key_but_the_accepted_kinds_as_dropped():
+    accepted = {"EncoderSample", "DriverStatus", "Heartbeat_hil", "Heartbeat_encoder", "Heartbeat_driver"}
+    assert set(DROPPED) == CONTROLLER_KEYS - accepted
 
 
 @FUZZ

@@ -1,6 +1,7 @@
 """The CAN protocol: the DBC both sides load, and the typed codec around it."""
 
 from hil.protocol.codec import (
+    DROP_REASONS,
     Codec,
     DriverStatus,
     EncoderSample,
@@ -14,6 +15,7 @@ from hil.protocol.codec import (
 from hil.protocol.counters import RollingCounter, next_counter
 
 __all__ = [
+    "DROP_REASONS",
     "Codec",
     "DriverStatus",
     "EncoderSample",

@@ -83,6 +83,10 @@ def _signal_name(field_name: str) -> str:
     return "".join(part.capitalize() for part in field_name.split("_"))
 
 
+# Every reason :meth:`Codec.classify` can give for dropping a frame.
+DROP_REASONS = ("error_frame", "remote", "extended", "unknown_id", "bad_length", "bad_crc", "bad_value")
+
+
 def crc8_sae_j1850(data: bytes, *, register: int = 0xFF) -> int:
     """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, no reflection, xor-out 0xFF (check("123456789") = 0x4B).
 
