@@ -21,16 +21,15 @@ from collections.abc import Sequence
 from typing import Any
 
 from hil.bench_stats import check_thresholds
+from hil.loop import BEST_TUNING, Tuning
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 SCENARIOS = ("idle", "cpu", "bus", "cpu+bus")
 SETUPS = ("inproc", "twoproc")
-# The best measured default (docs/timing.md): sleep to 200 µs before the deadline then spin, 1 ns timer
-# slack, garbage collector frozen. SCHED_FIFO and pinning are opt-in (they need privileges / a free core).
-DEFAULT_TUNING: dict[str, Any] = {"spin": 200e-6, "timer_slack_ns": 1, "fifo_priority": None, "cpus": None,
-                                  "gc_freeze": True, "prealloc": True}
-NO_TUNING: dict[str, Any] = {"spin": 0.0, "timer_slack_ns": None, "fifo_priority": None, "cpus": None,
-                             "gc_freeze": False, "prealloc": False}
+
+# The default is hil run's (hil.loop.BEST_TUNING, docs/timing.md); --no-tuning starts from every option off.
+DEFAULT_TUNING: dict[str, Any] = BEST_TUNING.as_dict()
+NO_TUNING: dict[str, Any] = Tuning().as_dict()
 
 
 def _rates(text: str) -> list[float]:

@@ -24,13 +24,12 @@ import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 import uuid
 from collections.abc import Callable
 from typing import Any
 
-from hil.loop import phase_lock
+from hil.loop import Tuning, phase_lock
 
 DEFAULT_CHANNEL = "239.74.163.2"
 
@@ -40,8 +39,7 @@ def default_case() -> dict[str, Any]:
     return {
         "setup": "inproc", "scenario": "idle", "rate": 1000.0, "duration": 10.0, "cycles": None,
         "bus_load_pct": 50.0, "bitrate": 1e6, "lead_us": 100.0, "stall_gap": 0.010,
-        "tuning": {"spin": 0.0, "timer_slack_ns": None, "fifo_priority": None, "cpus": None, "gc_freeze": False,
-                   "prealloc": False},
+        "tuning": Tuning().as_dict(),
         "openblas1": False, "cyclictest": True, "interface": None, "channel": None, "params": "default",
         "overrides": [], "theta0": 0.05, "slow_every": 0, "slow_periods": 0.0, "label": "",
     }
@@ -145,7 +143,7 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
 def _run_inproc(c: dict[str, Any], tuning: Any, period: float, duration: float, notes: list[str],
                 start_cyc: Callable[[], Any], bus_load_thread: Callable[..., Any]) -> dict[str, Any]:
     from firmware_sim.cli import rig_filters
-    from firmware_sim.rig import Rig, run_realtime
+    from firmware_sim.rig import Rig
     from hil.bench_frames import FrameRecorder, StampingBus, realtime_offset
     from hil.bus import FrameIO, open_bus
     from hil.control_node import ControlNode
@@ -154,6 +152,7 @@ def _run_inproc(c: dict[str, Any], tuning: Any, period: float, duration: float, 
     from hil.protocol import default_codec
     from hil.rig_io import RigInterface
     from hil.run import controller_filters
+    from hil.sim import rig_in_thread
 
     p, design = _make_parts(c)
     codec = default_codec()
@@ -171,21 +170,15 @@ def _run_inproc(c: dict[str, Any], tuning: Any, period: float, duration: float, 
         rig_io = FrameIO(rig_bus, time_source=clock.now, listener=rig_rec)
         rig = Rig(p, rig_io, codec=codec, theta0=c["theta0"], t0=clock.now())
         node = ControlNode(RigInterface(ctl_io, codec, p.encoders), Controller(design, Supervision.from_params(p)))
-        done = threading.Event()
-        rig_thread = threading.Thread(target=run_realtime, args=(rig, clock), kwargs={"should_stop": done.is_set},
-                                      daemon=True, name="rig")
-        rig_thread.start()
-        load = bus_load_thread(load_bus, c["bus_load_pct"], bitrate=c["bitrate"]) if load_bus else None
+        load = None
         try:
-            _wait_for(lambda: ctl_bus.last_encoder_arrival is not None, 2.0,
-                      lambda: node.rig.read(clock.now()))
-            cyc = start_cyc()
-            timing = _control_loop(c, clock, node, period, duration, ctl_bus, run_fixed_rate)
+            with rig_in_thread(rig, clock, node):
+                load = bus_load_thread(load_bus, c["bus_load_pct"], bitrate=c["bitrate"]) if load_bus else None
+                _wait_for(lambda: ctl_bus.last_encoder_arrival is not None, 2.0,
+                          lambda: node.rig.read(clock.now()))
+                cyc = start_cyc()
+                timing = _control_loop(c, clock, node, period, duration, ctl_bus, run_fixed_rate)
         finally:
-            node.safe_stop(clock.now(), "end of run")
-            time.sleep(0.02)
-            done.set()
-            rig_thread.join(timeout=2.0)
             if load is not None:
                 load[1].set()
                 load[0].join(timeout=2.0)

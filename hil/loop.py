@@ -22,7 +22,7 @@ import os
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Protocol
 
 from hil.errors import HilError
@@ -216,6 +216,12 @@ class Tuning:
     def clock(self) -> RealClock:
         """A :class:`RealClock` with this tuning's spin."""
         return RealClock(spin=self.spin)
+
+    def as_dict(self) -> dict[str, object]:
+        """The fields as a JSON-friendly dict (``cpus`` a list), as a ``hil bench`` case carries them."""
+        d = asdict(self)
+        d["cpus"] = list(self.cpus) if self.cpus is not None else None
+        return d
 
 
 # The best measured tuning on this project's machine (docs/timing.md): a short spin to the deadline

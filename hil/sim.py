@@ -11,12 +11,13 @@ Both sides go through the same codec, nodes and hardware interface as on a real 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -98,7 +99,6 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     applied = node.telemetry.applied
     stop_requested = should_stop or (lambda: False)
     wall0 = time.perf_counter()
-    rig_thread = None
     try:
         if cfg.lockstep:
 
@@ -127,11 +127,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             # anyway; on one core a stall of the (virtual) CPU freezes rig and controller together,
             # where on two the rig could freeze alone and the controller would rightly see stale data.
             saved_affinity = _pin_to_one_core() if cfg.single_core else None
-            done = threading.Event()
-            rig_thread = threading.Thread(target=run_realtime, args=(rig, clock),
-                                          kwargs={"should_stop": done.is_set}, daemon=True, name="rig")
             notifier = can.Notifier(tap, [logger]) if tap is not None else None
-            rig_thread.start()
 
             def cycle(k: int, t: float) -> bool:
                 node.cycle(clock.now(), period)
@@ -141,13 +137,10 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                 return True
 
             try:
-                timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=clock.now() + 0.01,
-                                        should_stop=stop_requested)
+                with rig_in_thread(rig, clock, node):
+                    timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=clock.now() + 0.01,
+                                            should_stop=stop_requested)
             finally:
-                node.safe_stop(clock.now(), "end of run")
-                time.sleep(0.02)
-                done.set()
-                rig_thread.join(timeout=2.0)
                 if notifier is not None:
                     notifier.stop()
                 if saved_affinity is not None:
@@ -168,6 +161,23 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     wall = time.perf_counter() - wall0
     summary = summarize(node, rig, timing, sim_seconds=timing.cycles * period, wall_seconds=wall, rate=cfg.rate)
     return SimResult(node=node, rig=rig, timing=timing, summary=summary)
+
+
+@contextlib.contextmanager
+def rig_in_thread(rig: Rig, clock: Any, node: ControlNode) -> Iterator[threading.Thread]:
+    """The rig's real-time loop in a thread for the ``with`` block; at its end, however it ends, the
+    controller safe-stops, the rig gets 20 ms to take the 0 V command, and its thread is stopped."""
+    done = threading.Event()
+    thread = threading.Thread(target=run_realtime, args=(rig, clock), kwargs={"should_stop": done.is_set},
+                              daemon=True, name="rig")
+    thread.start()
+    try:
+        yield thread
+    finally:
+        node.safe_stop(clock.now(), "end of run")
+        time.sleep(0.02)
+        done.set()
+        thread.join(timeout=2.0)
 
 
 def _pin_to_one_core() -> set[int] | None:
