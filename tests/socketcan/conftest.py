@@ -7,9 +7,9 @@ Linux machine with ``vcan0`` up and can-utils installed. ``tools/run_socketcan_t
   how to run them (the ordinary ``pytest`` must pass on a machine whose kernel has no CAN).
 * Inside the VM anything missing is a failure, never a skip.
 
-The two scenarios (rig started first / controller started first) run once per session: on
-``vcan0`` and ``vcan1`` with their slow start-ups overlapped when both exist (the VM creates
-``vcan1``), else one after the other on ``vcan0``. Logs, captures and both processes' output go
+The three scenarios (rig started first / controller started first / each process restarted) run once
+per session: on ``vcan0``, ``vcan1`` and ``vcan2`` with their slow start-ups overlapped when all three
+exist (the VM creates them), else one after the other on ``vcan0``. Logs, captures and both processes' output go
 to ``$PENDULUM_HIL_RESULTS/socketcan`` (the VM's writable share) or to pytest's temporary directory.
 """
 
@@ -30,7 +30,7 @@ import pytest
 
 IN_VM = os.environ.get("PENDULUM_HIL_IN_VM") == "1"
 CHANNEL = "vcan0"
-SECOND_CHANNEL = "vcan1"
+MORE_CHANNELS = ("vcan1", "vcan2")
 ARPHRD_CAN = 280
 HOW_TO_RUN = ("to run them use tools/run_socketcan_tests (it boots a small VM with vcan0 when this kernel has no "
               "CAN), or bring vcan0 up first: sudo tools/vcan-up; can-utils provides candump/cansend")
@@ -78,16 +78,18 @@ def socketcan_bus() -> str:
 
 @pytest.fixture(scope="session")
 def can_channels(socketcan_bus: str) -> Iterator[list[str]]:
-    """The buses the scenarios run on: vcan0, and vcan1 if it is up or (in the VM) can be made."""
-    created = False
-    if socketcan_problems(SECOND_CHANNEL) and IN_VM and not Path("/sys/class/net", SECOND_CHANNEL).exists():
-        made = subprocess.run(f"ip link add dev {SECOND_CHANNEL} type vcan && ip link set up {SECOND_CHANNEL}",
-                              shell=True, capture_output=True, text=True)
-        created = made.returncode == 0
-    channels = [socketcan_bus] + ([SECOND_CHANNEL] if not socketcan_problems(SECOND_CHANNEL) else [])
+    """The buses the scenarios run on: vcan0, and vcan1 and vcan2 if they are up or (in the VM) can be made."""
+    created = []
+    for name in MORE_CHANNELS:
+        if socketcan_problems(name) and IN_VM and not Path("/sys/class/net", name).exists():
+            made = subprocess.run(f"ip link add dev {name} type vcan && ip link set up {name}",
+                                  shell=True, capture_output=True, text=True)
+            if made.returncode == 0:
+                created.append(name)
+    channels = [socketcan_bus] + [name for name in MORE_CHANNELS if not socketcan_problems(name)]
     yield channels
-    if created:
-        subprocess.run(["ip", "link", "del", "dev", SECOND_CHANNEL], capture_output=True)
+    for name in created:
+        subprocess.run(["ip", "link", "del", "dev", name], capture_output=True)
 
 
 @pytest.fixture(scope="session")
@@ -101,27 +103,36 @@ def results_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def loop_runs(can_channels: list[str], results_dir: Path) -> dict:
-    """Both scenarios, run once: ``{"rig-first": LoopRun, "hil-first": LoopRun}``."""
-    from socketcan_harness import run_hil_first, run_rig_first
+    """The scenarios, run once: ``{"rig-first": LoopRun, "hil-first": LoopRun, "restarts": LoopRun}``."""
+    from socketcan_harness import run_hil_first, run_restarts, run_rig_first
 
     t0 = time.time()
-    if len(can_channels) >= 2:
+    parallel = len(can_channels) >= 3
+    if parallel:
         # Two balancing loops at once starve each other on the VM's two CPUs; the controllers' start-ups
-        # (imports: 30-40 s each in the VM) are what overlaps. The hil-first controller starts at once on
-        # vcan1 and waits in IDLE; the rig-first scenario's balance window opens once that controller is
-        # up; the hil-first rig starts once the rig-first scenario is over.
-        up, go = threading.Event(), threading.Event()
-        with ThreadPoolExecutor(max_workers=1) as pool:
-            later = pool.submit(run_hil_first, can_channels[1], results_dir / "hil-first", up=up, go=go)
+        # (imports: 50-60 s each in the VM) are what overlaps. The hil-first and the restarts controllers
+        # start at once on vcan1 and vcan2 and wait in IDLE; the rig-first scenario's balance window opens
+        # once both are up; the hil-first rig starts once the rig-first scenario is over, the restarts rig
+        # once the hil-first scenario is. (The restarted controller's start-up cannot overlap anything.)
+        up_hf, go_hf, up_rs, go_rs = (threading.Event() for _ in range(4))
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            hil_first = pool.submit(run_hil_first, can_channels[1], results_dir / "hil-first", up=up_hf, go=go_hf)
+            restarts = pool.submit(run_restarts, can_channels[2], results_dir / "restarts", up=up_rs, go=go_rs)
             try:
-                runs = {"rig-first": run_rig_first(can_channels[0], results_dir / "rig-first", after=up)}
+                try:
+                    runs = {"rig-first": run_rig_first(can_channels[0], results_dir / "rig-first",
+                                                       after=(up_hf, up_rs))}
+                finally:
+                    go_hf.set()
+                runs["hil-first"] = hil_first.result()
             finally:
-                go.set()
-            runs["hil-first"] = later.result()
+                go_rs.set()
+            runs["restarts"] = restarts.result()
     else:
         runs = {"rig-first": run_rig_first(can_channels[0], results_dir / "rig-first"),
-                "hil-first": run_hil_first(can_channels[0], results_dir / "hil-first")}
-    _RUNS.update(runs, _wall=time.time() - t0, _parallel=len(can_channels) >= 2)
+                "hil-first": run_hil_first(can_channels[0], results_dir / "hil-first"),
+                "restarts": run_restarts(can_channels[0], results_dir / "restarts")}
+    _RUNS.update(runs, _wall=time.time() - t0, _parallel=parallel)
     return runs
 
 
@@ -132,9 +143,9 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
     from socketcan_harness import timing_summary
 
     terminalreporter.section("socketcan scenarios")
-    mode = "overlapped on vcan0 and vcan1" if _RUNS["_parallel"] else "one after the other on vcan0"
-    terminalreporter.write_line(f"both scenarios {mode}: {_RUNS['_wall']:.1f} s")
-    for name in ("rig-first", "hil-first"):
+    mode = "overlapped on vcan0, vcan1 and vcan2" if _RUNS["_parallel"] else "one after the other on vcan0"
+    terminalreporter.write_line(f"the three scenarios {mode}: {_RUNS['_wall']:.1f} s")
+    for name in ("rig-first", "hil-first", "restarts"):
         run = _RUNS.get(name)
         if run is not None:
             terminalreporter.write_line(f"{name}: {timing_summary(run)}")

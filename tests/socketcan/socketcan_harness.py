@@ -21,7 +21,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,6 +49,7 @@ from vm_rig import OVERRIDES, RATE_HZ, STALE_TIME_S, WATCHDOG_S  # noqa: E402,F4
 # against the controller's real time. 50 ms: short pauses are physics, long ones still freeze the world.
 RIG_STALL_GAP_S = 0.05
 BALANCE_S = 6.0  # balanced time the scenario waits for before stopping a process (>= 5 s required)
+RESTART_BALANCE_S = 3.0  # the restarts scenario: balanced this long before each stop
 INJECT_AFTER_S = 3.0  # injections start this long into the balance
 AFTER_INJECTIONS_S = 2.5  # and the balance goes on at least this long after the last one
 HIL_START_TIMEOUT_S = float(os.environ.get("PENDULUM_HIL_START_TIMEOUT", "240"))  # imports take ~40 s in the VM
@@ -282,6 +283,8 @@ class LoopRun:
     hil_stdout: str = ""
     failure: str | None = None
     notes: list[str] = field(default_factory=list)
+    # every process of the scenario by its key (``hil``, ``rig``, ``hil2``, ...): rc, json, stdout, stderr
+    outputs: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     # -- views of the capture ----------------------------------------------------------------------
     def split_capture(self) -> tuple[list[Frame], list[Frame]]:
@@ -359,17 +362,24 @@ class Scenario:
         self.run.events[f"inject_{label}"] = t
 
     # -- processes --------------------------------------------------------------------------------------
-    def start_rig(self, *extra: str) -> Proc:
+    def _start(self, key: str, program: str, argv: list[str]) -> Proc:
+        """Start a process under ``key`` (``rig``, ``hil``, or ``rig2``... for a restart): event ``<key>_started``."""
+        if key in self.procs:
+            raise ScenarioError(f"a process {key!r} was already started in this scenario")
+        name = program if key in ("rig", "hil") else f"{program}-{key}"
+        self.procs[key] = proc = Proc(name, argv, self.run.outdir)
+        self.run.events[f"{key}_started"] = proc.started
+        return proc
+
+    def start_rig(self, *extra: str, key: str = "rig") -> Proc:
         """``firmware-sim -i socketcan -c <channel> ... --json``."""
         argv = [*console_script("firmware-sim"), "-i", "socketcan", "-c", self.run.channel, "--ignore-config",
                 *(a for o in OVERRIDES for a in ("--set", o)), "--stall-gap", str(RIG_STALL_GAP_S), *extra, "--json"]
         if REALTIME:
             argv[-1:-1] = ["--fifo", str(RIG_FIFO)]
-        self.procs["rig"] = proc = Proc("firmware-sim", argv, self.run.outdir)
-        self.run.events["rig_started"] = proc.started
-        return proc
+        return self._start(key, "firmware-sim", argv)
 
-    def start_hil(self, *extra: str) -> Proc:
+    def start_hil(self, *extra: str, key: str = "hil") -> Proc:
         """``hil run -i socketcan -c <channel> --rate <RATE_HZ> ... --json`` (runs until stopped)."""
         argv = [*console_script("hil"), "run", "-i", "socketcan", "-c", self.run.channel, "--ignore-config",
                 "--rate", str(RATE_HZ), *(a for o in OVERRIDES for a in ("--set", o)), "--spin-us", "0", *extra,
@@ -377,9 +387,7 @@ class Scenario:
         design = os.environ.get("PENDULUM_HIL_DESIGN")
         if design and Path(design).is_file():  # frozen on the host by tools/run_socketcan_tests
             argv[-1:-1] = ["--design", design]
-        self.procs["hil"] = proc = Proc("hil", argv, self.run.outdir)
-        self.run.events["hil_started"] = proc.started
-        return proc
+        return self._start(key, "hil", argv)
 
     def wait(self, predicate: Callable[[Frame, Any], bool], timeout: float, what: str, *,
              proc: str | None = None, since: int = 0) -> Frame:
@@ -402,14 +410,21 @@ class Scenario:
                 os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(HIL_FIFO))
         self.run.notes.append(f"{p.name}: SCHED_FIFO {HIL_FIFO}")
 
-    def wait_balancing(self, timeout: float) -> float:
-        """Wait for the controller's ACTIVE heartbeat and an enabled driver; returns the catch time."""
-        active = self.wait(heartbeat_in("hil", NodeState.ACTIVE), timeout, "the controller never balanced",
-                           proc="hil")
+    def wait_balancing(self, timeout: float, *, since: int = 0, hil: str = "hil", rig: str = "rig",
+                       event: str = "balancing") -> float:
+        """Wait for the controller's ACTIVE heartbeat and an enabled driver (in the monitor's frames from
+        index ``since``, from processes ``hil`` and ``rig``); records and returns the catch time."""
+        active = self.wait(heartbeat_in("hil", NodeState.ACTIVE), timeout, f"the controller ({hil}) never balanced",
+                           proc=hil, since=since)
         self.wait(lambda f, rec: isinstance(rec, DriverStatus) and rec.enabled and f.t >= active.t, 10,
-                  "the driver never reported Enabled=1 while the controller balanced", proc="rig")
-        self.run.events["balancing"] = active.t
+                  f"the driver ({rig}) never reported Enabled=1 while the controller balanced", proc=rig, since=since)
+        self.run.events[event] = active.t
         return active.t
+
+    def mark(self) -> int:
+        """The monitor's frame count now: wait from here for what happens next."""
+        assert self.monitor is not None
+        return len(self.monitor)
 
     @staticmethod
     def sleep_until(t: float) -> None:
@@ -419,19 +434,17 @@ class Scenario:
     def collect(self) -> None:
         """Stop whatever still runs (by PID), read the capture and the outputs; each part whatever the others do."""
         run = self.run
-        for key in ("hil", "rig"):
-            p = self.procs.get(key)
-            if p is None:
-                continue
+        for key, p in self.procs.items():
             if p.alive():
                 run.notes.append(f"{p.name} was still running at the end: stopped with SIGTERM")
             cpu = p.cpu_at_signal if p.cpu_at_signal is not None else p.cpu_seconds()
             if cpu is not None:
                 run.notes.append(f"{p.name}: {cpu:.1f} s CPU in {time.time() - p.started:.1f} s")
             rc = p.stop()
+            run.outputs[key] = {"rc": rc, "json": p.json(), "stdout": p.stdout(), "stderr": p.stderr()}
             if key == "hil":
                 run.hil_rc, run.hil_json, run.hil_stderr, run.hil_stdout = rc, p.json(), p.stderr(), p.stdout()
-            else:
+            elif key == "rig":
                 run.rig_rc, run.rig_json, run.rig_stderr = rc, p.json(), p.stderr()
         try:
             time.sleep(0.2)  # let candump take the last frames off its socket
@@ -473,6 +486,7 @@ def scenario(channel: str, order: str, outdir: Path) -> Iterator[tuple[Scenario,
         (outdir / "run.json").write_text(json.dumps(
             {"order": order, "channel": channel, "failure": run.failure, "events": run.events, "notes": run.notes,
              "hil_rc": run.hil_rc, "rig_rc": run.rig_rc, "hil": run.hil_json, "rig": run.rig_json,
+             "outputs": {k: {"rc": o["rc"], "json": o["json"]} for k, o in run.outputs.items()},
              "injected": [(f.t, f"{f.id:03X}#{f.data.hex()}") for f in run.injected]}, indent=2, default=str))
 
 
@@ -486,15 +500,15 @@ def bad_crc(data: bytes) -> bytes:
     return data[:-1] + bytes([data[-1] ^ 0xFF])
 
 
-def run_rig_first(channel: str, outdir: Path, *, after: threading.Event | None = None) -> LoopRun:
+def run_rig_first(channel: str, outdir: Path, *, after: Sequence[threading.Event] = ()) -> LoopRun:
     """firmware-sim first (pendulum held upright, cart 5 cm off centre), then hil; SIGKILL hil at the end.
 
     Injected with cansend on the command ID while balancing: a frame of the wrong length, one with a
     bad CRC, and one frame on an ID nobody takes. After the kill and the watchdog trip: a valid
     ``Enable=0`` command (re-arms the driver), the same frame again (stale counter), a counter jump.
 
-    ``after``: the balance window (injections, the kill) starts only once it is set, so that no other
-    process's start-up runs through it (it waits at most the controller's start-up timeout).
+    ``after``: the balance window (injections, the kill) starts only once these are set, so that no other
+    process's start-up runs through it (it waits at most the controller's start-up timeout for each).
     """
     with scenario(channel, "rig-first", outdir) as (sc, run):
         sc.open_bus()
@@ -508,8 +522,9 @@ def run_rig_first(channel: str, outdir: Path, *, after: threading.Event | None =
         sc.wait(heartbeat_in("hil"), HIL_START_TIMEOUT_S, "hil never sent a heartbeat", proc="hil")
         sc.realtime("hil")
         t_bal = sc.wait_balancing(30)
-        if after is not None:
-            after.wait(HIL_START_TIMEOUT_S)
+        if after:
+            for event in after:
+                event.wait(HIL_START_TIMEOUT_S)
             t_bal = max(t_bal, time.time())
             run.events["window"] = t_bal
         sc.sleep_until(t_bal + INJECT_AFTER_S)
@@ -592,6 +607,73 @@ def run_hil_first(channel: str, outdir: Path, *, up: threading.Event | None = No
     return run
 
 
+def run_restarts(channel: str, outdir: Path, *, up: threading.Event | None = None,
+                 go: threading.Event | None = None) -> LoopRun:
+    """Each process restarted in turn while the other stays up (``hil run --recover``, ``firmware-sim --hold
+    always``, the pendulum upright and the cart 5 cm off centre).
+
+    The controller starts first and waits in IDLE (``up`` / ``go`` as in :func:`run_hil_first`); the rig
+    starts, the controller catches and balances. The rig is stopped (SIGTERM): the controller safe-stops on
+    stale data and stays up. A new rig process starts (``rig2``; its assistant holds the pendulum until the
+    driver is enabled): the controller re-arms on the fresh data and catches again. The controller is
+    killed (SIGKILL): the rig's watchdog trips and the assistant holds the pendulum. A new controller starts
+    (``hil2``): it re-arms the driver with its first commands, catches and balances; SIGTERM stops it
+    cleanly, then the rig.
+    """
+    with scenario(channel, "restarts", outdir) as (sc, run):
+        try:
+            sc.open_bus()
+            hil = sc.start_hil("--recover")
+            first = sc.wait(heartbeat_in("hil"), HIL_START_TIMEOUT_S, "hil never sent a heartbeat", proc="hil")
+            run.events["hil_up"] = first.t
+        finally:
+            if up is not None:
+                up.set()
+        if go is not None:
+            go.wait()
+        sc.realtime("hil")
+        held = ("--theta0", "0", "--x0", "0.05", "--hold", "always")
+        rig = sc.start_rig(*held)
+        t_bal = sc.wait_balancing(RIG_START_TIMEOUT_S)
+        sc.sleep_until(t_bal + RESTART_BALANCE_S)
+        # the rig goes away and comes back
+        mark = sc.mark()
+        run.events["stop_rig"] = rig.signal(signal.SIGTERM)
+        rig.wait(30)
+        stopped = sc.wait(heartbeat_in("hil", NodeState.FAULT), 10,
+                          "the controller did not stop when the rig went silent", proc="hil", since=mark)
+        run.events["hil_fault"] = stopped.t
+        time.sleep(2 * STALE_TIME_S)
+        mark = sc.mark()
+        rig2 = sc.start_rig(*held, key="rig2")
+        sc.wait_balancing(RIG_START_TIMEOUT_S, since=mark, rig="rig2", event="balancing_again")
+        sc.sleep_until(run.events["balancing_again"] + RESTART_BALANCE_S)
+        # the controller dies and a new one takes over
+        mark = sc.mark()
+        run.events["kill_hil"] = hil.signal(signal.SIGKILL)
+        hil.wait(10)
+        trip = sc.wait(lambda f, rec: isinstance(rec, DriverStatus) and rec.watchdog_tripped, 10,
+                       "the driver never reported WatchdogTripped after the controller was killed", proc="rig2",
+                       since=mark)
+        run.events["watchdog_tripped"] = trip.t
+        mark = sc.mark()
+        sc.start_hil(key="hil2")
+        first = sc.wait(heartbeat_in("hil"), HIL_START_TIMEOUT_S, "the new hil never sent a heartbeat", proc="hil2",
+                        since=mark)
+        run.events["hil2_up"] = first.t
+        sc.realtime("hil2")
+        sc.wait_balancing(30, since=mark, hil="hil2", rig="rig2", event="balancing_third")
+        sc.sleep_until(run.events["balancing_third"] + RESTART_BALANCE_S)
+        hil2 = sc.procs["hil2"]
+        run.events["stop_hil2"] = hil2.signal(signal.SIGTERM)
+        if hil2.wait(30) is None:
+            raise ScenarioError("the new hil did not stop within 30 s of SIGTERM")
+        time.sleep(0.3)
+        run.events["stop_rig2"] = rig2.signal(signal.SIGTERM)
+        rig2.wait(30)
+    return run
+
+
 def timing_summary(run: LoopRun) -> str:
     """One line of what a scenario measured: start-up times, balance, stop latencies, gaps."""
     parts = [f"FAILED ({run.failure})"] if run.failure else []
@@ -607,7 +689,7 @@ def timing_summary(run: LoopRun) -> str:
             parts.append(f"{name} start-up {t - ev[key]:.1f} s")
     hb = [(f.t, f.record().state) for f in loop if f.id == IDS["HeartbeatHil"]]
     active = [t for t, s in hb if s == NodeState.ACTIVE]
-    if active:
+    if active and run.order != "restarts":  # there: three balances, told apart by the restart lines below
         parts.append(f"balanced {active[-1] - active[0]:.1f} s")
     cmds = [f for f in loop if f.id == IDS["MotorCommand"]]
     if "watchdog_tripped" in ev and cmds:
@@ -618,8 +700,13 @@ def timing_summary(run: LoopRun) -> str:
         off = next((f.t for f in cmds if f.t > rig_t[-1] and not f.record().enable), None)
         if off is not None:
             parts.append(f"controller stopped {1e3 * (off - rig_t[-1]):.0f} ms after the rig went silent")
+    if run.order == "restarts":
+        for label, started, caught in (("new rig", "rig2_started", "balancing_again"),
+                                       ("new controller", "hil2_started", "balancing_third")):
+            if started in ev and caught in ev:
+                parts.append(f"{label} started to caught {ev[caught] - ev[started]:.1f} s")
     samples = [f.t for f in loop if f.id == IDS["EncoderSample"]]
-    if len(samples) > 1:
+    if len(samples) > 1 and run.order != "restarts":  # there the rig is away for seconds on purpose
         gaps = [b - a for a, b in itertools.pairwise(samples)]
         parts.append(f"sample gap max {1e3 * max(gaps):.0f} ms (nominal {1e3 / RATE_HZ:.0f})")
     if run.rig_json:
