@@ -9,6 +9,7 @@ real bus; the lock-step orchestrator in :mod:`hil.sim` calls ``tick`` and ``poll
 from __future__ import annotations
 
 import random
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -198,7 +199,10 @@ def run_realtime(rig: Rig, clock: Any, *, until: float | None = None, should_sto
             return
         now = comp.now()
         wait = min(max(0.0, rig.next_due() - now), rx_wait_max)
+        faults = rig.io.stats["rx_fault"]
         frame = rig.io.recv(wait)
+        if frame is None and rig.io.stats["rx_fault"] != faults:
+            time.sleep(wait)  # a failing bus (interface down, adapter gone) returns at once: do not spin on it
         now = comp.now()
         if frame is not None:
             rig.handle(frame, now)

@@ -164,7 +164,8 @@ class FrameIO:
     """Frames in and out of one python-can bus, with counters; never raises from send/recv.
 
     ``stats`` counts ``tx``, ``tx_error``, ``rx``, ``rx_error_frames`` and ``rx_fault`` (the backend
-    failed during receive); ``last_error`` keeps the last backend error text. Received frames are
+    failed during receive); ``last_error`` keeps the last backend error text, ``last_tx_error`` the
+    last of a send. Received frames are
     stamped on the loop's clock: with ``bus_time_offset`` (wall time minus loop-clock time, for a real
     clock) the backend's own receive stamp is moved onto the loop clock, so a frame's age is real
     (socketcan stamps in the kernel at arrival); otherwise, with ``time_source`` (a simulated clock),
@@ -179,6 +180,7 @@ class FrameIO:
         self._sent_ids: set[int] = set()  # only frames on these IDs can be our own echoes
         self.stats: Counter[str] = Counter()
         self.last_error: str | None = None
+        self.last_tx_error: str | None = None
         self._time_source = time_source
         self._bus_time_offset = bus_time_offset
         self.listener = listener  # e.g. a can.Logger: sees every frame sent and received here
@@ -190,7 +192,7 @@ class FrameIO:
             self.bus.send(msg, timeout=0.001)
         except (can.CanError, OSError, ValueError) as err:
             self.stats["tx_error"] += 1
-            self.last_error = f"send 0x{arbitration_id:03X}: {err}"
+            self.last_error = self.last_tx_error = f"send 0x{arbitration_id:03X}: {err}"
             return False
         self.stats["tx"] += 1
         self._sent_recently.append((arbitration_id, bytes(data)))
@@ -207,7 +209,7 @@ class FrameIO:
             self.bus.send(msg, timeout=0.001)
         except (can.CanError, OSError, ValueError) as err:
             self.stats["tx_error"] += 1
-            self.last_error = f"send: {err}"
+            self.last_error = self.last_tx_error = f"send: {err}"
             return False
         self.stats["tx"] += 1
         return True

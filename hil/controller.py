@@ -173,7 +173,8 @@ class Controller:
             self._fault(t, f"bus-off ({r.bus_error_text})")
             return
         if r.tx_failures_in_row >= self.sup.max_tx_failures:
-            self._fault(t, f"cannot send on the bus ({r.tx_failures_in_row} commands in a row failed)")
+            self._fault(t, f"cannot send on the bus ({r.tx_failures_in_row} commands in a row failed; "
+                           f"{r.tx_error_text or 'no error text'})")
             return
         if r.foreign_commands:
             self._fault(t, f"foreign node sending on the motor command ID ({r.foreign_commands} frames)")

@@ -66,6 +66,7 @@ class Reading:
     bus_off: bool = False
     bus_error_text: str = ""
     tx_failures_in_row: int = 0
+    tx_error_text: str = ""
     heartbeats: dict[str, float] | None = None
 
 
@@ -127,6 +128,8 @@ class RigInterface:
             r.bus_error_text = self.io.last_error or "receive failed"
         self._io_faults = faults
         r.tx_failures_in_row = self.tx_failures_in_row
+        if self.tx_failures_in_row:
+            r.tx_error_text = self.io.last_tx_error or "send failed"
         if r.sample is not None:
             r.theta, r.x = calibrate(self.enc, r.sample)
             self.last_sample, self.last_sample_time = r.sample, r.sample_time

@@ -1,4 +1,5 @@
-"""FrameIO: filters in software without ending a drain early, drops its own echoes, never raises."""
+"""FrameIO: filters in software without ending a drain early, drops its own echoes, never raises; a failing
+bus reaches the controller as words and does not make the rig's loop spin."""
 
 from __future__ import annotations
 
@@ -7,8 +8,13 @@ import uuid
 import can
 import pytest
 
+from firmware_sim.rig import Rig, run_realtime
+from hil import params
 from hil.bus import FrameIO, id_filters, open_bus, parse_bus_kwargs
 from hil.errors import BusError
+from hil.loop import RealClock
+from hil.protocol import default_codec
+from hil.rig_io import RigInterface
 
 
 def pair(**kw):
@@ -72,3 +78,21 @@ def test_bus_kwargs_and_filters():
         parse_bus_kwargs(["novalue"])
     assert id_filters([0x110, 0x101, 0x110]) == [{"can_id": 0x101, "can_mask": 0x7FF, "extended": False},
                                                  {"can_id": 0x110, "can_mask": 0x7FF, "extended": False}]
+
+
+def test_commands_the_bus_refuses_reach_the_controller_with_the_backends_words():
+    io = FrameIO(open_bus("virtual", uuid.uuid4().hex, ignore_config=True))
+    io.bus.shutdown()
+    rig = RigInterface(io, default_codec(), params.load("default").encoders)
+    assert [rig.write(0.0, 1.0, True) for _ in range(3)] == [False] * 3
+    r = rig.read(0.0)
+    assert r.tx_failures_in_row == 3 and r.tx_error_text.startswith("send 0x101:")
+
+
+def test_the_rig_loop_waits_instead_of_spinning_on_a_bus_that_fails_at_once():
+    io = FrameIO(open_bus("virtual", uuid.uuid4().hex, ignore_config=True))
+    rig = Rig(params.load("default"), io)
+    io.bus.shutdown()
+    clock = RealClock()
+    run_realtime(rig, clock, until=clock.now() + 0.2)
+    assert 0 < io.stats["rx_fault"] < 1000  # waits of at most 2.5 ms: ~80; a spin would be ~10^5

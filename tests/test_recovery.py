@@ -64,8 +64,9 @@ def test_bus_off_stops_at_once_and_says_so():
 
 def test_commands_that_cannot_be_sent_stop_the_controller():
     c = balancing_controller()
-    c.update(0.002, 0.001, Reading(last_sample_time=0.001, tx_failures_in_row=3))
-    assert c.mode == Mode.FAULT and "cannot send" in c.reason
+    c.update(0.002, 0.001, Reading(last_sample_time=0.001, tx_failures_in_row=3,
+                                   tx_error_text="send 0x101: Failed to transmit: [Errno 100] Network is down"))
+    assert c.mode == Mode.FAULT and "cannot send" in c.reason and "Network is down" in c.reason, c.reason
 
 
 def test_error_frames_are_described_from_their_class_bits():
