@@ -42,7 +42,7 @@ MARKER_ID = 0x7FF  # sent once before anything starts: proves candump recorded f
 
 # The loop rate the emulated VM sustains, the slower rig and the supervision times scaled to it: vm_rig.py.
 # Both processes get the same overrides: one rig definition.
-from vm_rig import OVERRIDES, RATE_HZ, STALE_TIME_S, WATCHDOG_S  # noqa: E402,F401
+from vm_rig import OVERRIDES, RATE_HZ, STALE_TIME_S, WATCHDOG_S  # noqa: E402
 
 # The emulated VM runs Python ~18x slower and pauses processes for 10-100 ms thousands of times a
 # minute; with the 5 ms default the simulated rig would pause through each and run in slow motion
@@ -202,6 +202,7 @@ class Monitor:
         self.bus = can.Bus(interface="socketcan", channel=channel, ignore_config=True, receive_own_messages=False,
                            can_filters=[{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in watched])
         self.frames: list[tuple[Frame, Any]] = []
+        self.errors: list[str] = []
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"monitor-{channel}", daemon=True)
@@ -209,7 +210,12 @@ class Monitor:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            msg = self.bus.recv(timeout=0.1)
+            try:
+                msg = self.bus.recv(timeout=0.1)
+            except can.CanError as err:  # the interface taken down on purpose: report it, keep listening
+                self.errors.append(str(err))
+                time.sleep(0.05)
+                continue
             if msg is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 continue
             frame = Frame(msg.timestamp, msg.arbitration_id, bytes(msg.data))
@@ -343,7 +349,8 @@ class Scenario:
         """candump from the very start, the monitor, and a marker frame both must see."""
         run = self.run
         self._capture_file = (run.outdir / "candump.log").open("wb")
-        self.candump = subprocess.Popen(["candump", "-L", "-d", run.channel], stdin=subprocess.DEVNULL,
+        # -D: go on when the interface goes down (the restarts scenario takes it down and up again)
+        self.candump = subprocess.Popen(["candump", "-L", "-d", "-D", run.channel], stdin=subprocess.DEVNULL,
                                         stdout=self._capture_file, stderr=subprocess.STDOUT)
         self.monitor = Monitor(run.channel)
         time.sleep(0.3)  # candump is C: it is reading well before this
@@ -420,6 +427,15 @@ class Scenario:
                   f"the driver ({rig}) never reported Enabled=1 while the controller balanced", proc=rig, since=since)
         self.run.events[event] = active.t
         return active.t
+
+    def set_link(self, state: str) -> tuple[float, float]:
+        """``ip link set dev <channel> up|down`` (root); (time before, time after) the command."""
+        before = time.time()
+        result = subprocess.run(["ip", "link", "set", "dev", self.run.channel, state], capture_output=True,
+                                text=True, timeout=30)
+        if result.returncode != 0:
+            raise ScenarioError(f"ip link set {self.run.channel} {state} failed: {result.stderr.strip()}")
+        return before, time.time()
 
     def mark(self) -> int:
         """The monitor's frame count now: wait from here for what happens next."""
@@ -617,8 +633,9 @@ def run_restarts(channel: str, outdir: Path, *, up: threading.Event | None = Non
     stale data and stays up. A new rig process starts (``rig2``; its assistant holds the pendulum until the
     driver is enabled): the controller re-arms on the fresh data and catches again. The controller is
     killed (SIGKILL): the rig's watchdog trips and the assistant holds the pendulum. A new controller starts
-    (``hil2``): it re-arms the driver with its first commands, catches and balances; SIGTERM stops it
-    cleanly, then the rig.
+    (``hil2``): it re-arms the driver with its first commands, catches and balances. Then the interface
+    goes down (``ip link set down``, as root; else SIGTERM stops the controller): the controller cannot
+    send, stops and exits 1; the rig's watchdog trips. The interface comes back up; the rig is stopped.
     """
     with scenario(channel, "restarts", outdir) as (sc, run):
         try:
@@ -665,10 +682,22 @@ def run_restarts(channel: str, outdir: Path, *, up: threading.Event | None = Non
         sc.wait_balancing(30, since=mark, hil="hil2", rig="rig2", event="balancing_third")
         sc.sleep_until(run.events["balancing_third"] + RESTART_BALANCE_S)
         hil2 = sc.procs["hil2"]
-        run.events["stop_hil2"] = hil2.signal(signal.SIGTERM)
+        if os.geteuid() != 0:
+            run.notes.append("not root: the interface was not taken down; SIGTERM stopped the new controller")
+            run.events["stop_hil2"] = hil2.signal(signal.SIGTERM)
+        else:
+            # link_down: when the interface was certainly down; link_up: the latest it was still down
+            run.events["stop_hil2"], run.events["link_down"] = sc.set_link("down")
         if hil2.wait(30) is None:
-            raise ScenarioError("the new hil did not stop within 30 s of SIGTERM")
-        time.sleep(0.3)
+            raise ScenarioError("the new hil did not stop within 30 s")
+        run.events["hil2_exited"] = hil2.ended or time.time()
+        if "link_down" in run.events:
+            time.sleep(max(0.0, run.events["link_down"] + 3 * WATCHDOG_S - time.time()))  # the rig trips meanwhile
+            mark = sc.mark()
+            run.events["link_up"], _ = sc.set_link("up")
+            sc.wait(lambda f, rec: isinstance(rec, DriverStatus), 10,
+                    "the rig did not send again once the interface was back up", proc="rig2", since=mark)
+        time.sleep(0.5)
         run.events["stop_rig2"] = rig2.signal(signal.SIGTERM)
         rig2.wait(30)
     return run
@@ -705,6 +734,8 @@ def timing_summary(run: LoopRun) -> str:
                                        ("new controller", "hil2_started", "balancing_third")):
             if started in ev and caught in ev:
                 parts.append(f"{label} started to caught {ev[caught] - ev[started]:.1f} s")
+        if "link_down" in ev and "hil2_exited" in ev:
+            parts.append(f"interface down: the controller exited {ev['hil2_exited'] - ev['link_down']:.2f} s later")
     samples = [f.t for f in loop if f.id == IDS["EncoderSample"]]
     if len(samples) > 1 and run.order != "restarts":  # there the rig is away for seconds on purpose
         gaps = [b - a for a, b in itertools.pairwise(samples)]

@@ -9,6 +9,7 @@ the old one had stopped.
 from __future__ import annotations
 
 import itertools
+import os
 
 import pytest
 from socketcan_harness import (
@@ -28,6 +29,7 @@ from hil.protocol import NodeState
 from hil.rig_io import calibrate
 
 pytestmark = pytest.mark.socketcan
+IN_VM = os.environ.get("PENDULUM_HIL_IN_VM") == "1"
 
 P = params_mod.load("default")
 VM_SLACK_S = 0.5  # the emulated VM pauses processes for 100-300 ms now and then
@@ -99,7 +101,7 @@ def test_the_controller_stops_when_the_rig_goes_and_catches_again_when_a_new_rig
 
 def test_a_new_controller_takes_over_after_the_old_one_was_killed(restarts: LoopRun) -> None:
     """Controller killed: the rig's watchdog trips (0 V) and its assistant holds the pendulum; a new
-    controller re-arms the driver with its first commands, catches, balances, and stops cleanly on SIGTERM."""
+    controller re-arms the driver with its first commands, catches and balances."""
     run, ev = restarts, restarts.events
     old_cmds = [f for f in run.frames_of("MotorCommand") if f.t < ev["hil2_started"]]
     new_cmds = decoded_between(run, "MotorCommand", ev["hil2_started"], float("inf"))
@@ -117,33 +119,60 @@ def test_a_new_controller_takes_over_after_the_old_one_was_killed(restarts: Loop
     assert rearmed - first_new_cmd.t < 1.0, "its Enable=0 commands re-armed the driver"
     t0, t1 = active_span(run, first_new_cmd.t, ev["stop_hil2"] + VM_SLACK_S)
     assert t1 - t0 >= RESTART_BALANCE_S - VM_SLACK_S
-    assert t1 >= ev["stop_hil2"] - VM_SLACK_S, "it balanced until SIGTERM"
+    assert t1 >= ev["stop_hil2"] - VM_SLACK_S, "it balanced until it was stopped"
     assert_balanced(run, t0, t1)
-    first_off = next(f.t for f, rec in new_cmds if f.t >= t0 and not rec.enable)
-    assert first_off >= ev["stop_hil2"], "it disabled the driver only when told to stop"
-    after = [rec for f, rec in new_cmds if f.t >= first_off]
-    assert len(after) >= 3 and all(not c.enable and c.voltage == 0 for c in after), "SIGTERM: 0 V and disable"
-    hil2 = run.outputs["hil2"]
-    report = hil2["json"]
-    assert report is not None, f"no JSON from the new hil: {hil2['stdout'][-500:]!r}"
-    assert (report["final_mode"], report["interrupted_by"]) == ("stopped", "SIGTERM")
-    assert hil2["rc"] == 0, "a stop on SIGTERM that was not a fault exits 0"
+    enabled = [rec.enable for f, rec in new_cmds if t0 + 0.1 < f.t < ev["stop_hil2"]]
+    assert enabled and all(enabled), "every command while balancing enables the driver"
     rig2 = run.outputs["rig2"]["json"]
-    assert rig2["driver"]["watchdog_trips"] == 1
     assert rig2["driver"]["rejected"] == 0, "the trip reset the counter check: the new controller's counter is taken"
     assert rig2["hold_releases"] == 2, "the assistant let go for the old controller's catch and the new one's"
 
 
-def test_each_restart_shows_on_the_wire_as_that_process_counting_from_zero(restarts: LoopRun) -> None:
-    """Within each process's life every counter steps by one; a restarted process's counters start at 0."""
+def test_the_interface_going_down_stops_the_controller_and_the_rig_cuts_the_motor(restarts: LoopRun) -> None:
+    """``ip link set vcan2 down`` under the balancing new controller: its sends fail, it stops with the
+    kernel's words and exits 1; the rig, which can neither hear nor speak, trips its watchdog to 0 V and
+    says so on the wire once the interface is back up."""
     run, ev = restarts, restarts.events
+    if "link_down" not in ev:
+        if IN_VM or os.environ.get("CI") == "true":
+            pytest.fail(f"the interface was not taken down: {run.notes}")
+        pytest.skip("taking vcan down needs root: " + "; ".join(run.notes))
+    hil2 = run.outputs["hil2"]
+    report = hil2["json"]
+    assert report is not None, f"no JSON from the new hil: {hil2['stdout'][-500:]!r}"
+    assert hil2["rc"] == 1 and report["final_mode"] == "fault"
+    assert report["reason"].startswith("cannot send on the bus"), report["reason"]
+    assert "Network is down" in report["reason"], report["reason"]
+    assert ev["hil2_exited"] - ev["link_down"] < 3 * PERIOD_S + 10 * VM_SLACK_S, "it stopped within a few cycles"
+    assert not [f for f in run.loop_frames if ev["link_down"] < f.t < ev["link_up"]], "the bus was down"
+    back = decoded_between(run, "DriverStatus", ev["link_up"], float("inf"))
+    assert back, "the rig spoke again once the interface was up"
+    assert all(s.watchdog_tripped and not s.enabled and s.applied_voltage == 0 for _, s in back), \
+        "0 V and WatchdogTripped: the motor was cut while nobody could reach the rig"
+    rig2 = run.outputs["rig2"]["json"]
+    assert rig2["driver"]["watchdog_trips"] == 2, "one trip for the killed controller, one for the lost bus"
+    assert rig2["io"].get("tx_error", 0) > 0, "its own sends failed while the interface was down"
+    assert not rig2["driver"]["enabled"]
+
+
+def test_each_restart_shows_on_the_wire_as_that_process_counting_from_zero(restarts: LoopRun) -> None:
+    """Within each process's life every counter steps by one; a restarted process's counters start at 0.
+
+    (While the interface was down the rig's frames could not be sent, and its counters went on: they step
+    by one on either side of that gap.)
+    """
+    run, ev = restarts, restarts.events
+    down = (ev["link_down"], ev["link_up"]) if "link_down" in ev else None
     for kind, bits in COUNTER_BITS.items():
         restart = ev["rig2_started"] if IDS[kind] in RIG_IDS else ev["hil2_started"]
         counters = [(f.t, rec.counter) for f, rec in run.decoded(kind)]
         old = [c for t, c in counters if t < restart]
-        new = [c for t, c in counters if t > restart]
+        new = [(t, c) for t, c in counters if t > restart]
         assert len(old) > 5 and len(new) > 5, kind
-        assert new[0] == 0, f"{kind}: the new process's first counter is {new[0]}"
-        for life in (old, new):
+        assert new[0][1] == 0, f"{kind}: the new process's first counter is {new[0][1]}"
+        lives = [old, [c for t, c in new if down is None or t < down[0]]]
+        if down is not None:
+            lives.append([c for t, c in new if t > down[1]])
+        for life in lives:
             steps = {(b - a) % (1 << bits) for a, b in itertools.pairwise(life)}
-            assert steps == {1}, f"{kind}: counter steps {sorted(steps)}"
+            assert steps <= {1}, f"{kind}: counter steps {sorted(steps)}"
