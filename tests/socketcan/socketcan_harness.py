@@ -437,6 +437,33 @@ class Scenario:
             raise ScenarioError(f"ip link set {self.run.channel} {state} failed: {result.stderr.strip()}")
         return before, time.time()
 
+    def controller_first(self, *extra: str, up: threading.Event | None, go: threading.Event | None) -> Proc:
+        """Open the bus, start ``hil run`` and wait for its first heartbeat (event ``hil_up``); set ``up``
+        (also on failure), wait for ``go``, then give the controller's loop SCHED_FIFO."""
+        try:
+            self.open_bus()
+            hil = self.start_hil(*extra)
+            first = self.wait(heartbeat_in("hil"), HIL_START_TIMEOUT_S, "hil never sent a heartbeat", proc="hil")
+            self.run.events["hil_up"] = first.t
+        finally:
+            if up is not None:
+                up.set()
+        if go is not None:
+            go.wait()
+        self.realtime("hil")
+        return hil
+
+    def kill_controller_until_the_watchdog_trips(self, hil: Proc, rig: str) -> None:
+        """SIGKILL ``hil`` (event ``kill_hil``) and wait for the driver of ``rig`` to report the watchdog trip
+        (event ``watchdog_tripped``)."""
+        mark = self.mark()
+        self.run.events["kill_hil"] = hil.signal(signal.SIGKILL)
+        hil.wait(10)
+        trip = self.wait(lambda f, rec: isinstance(rec, DriverStatus) and rec.watchdog_tripped, 10,
+                         "the driver never reported WatchdogTripped after the controller was killed", proc=rig,
+                         since=mark)
+        self.run.events["watchdog_tripped"] = trip.t
+
     def mark(self) -> int:
         """The monitor's frame count now: wait from here for what happens next."""
         assert self.monitor is not None
@@ -551,17 +578,10 @@ def run_rig_first(channel: str, outdir: Path, *, after: Sequence[threading.Event
         time.sleep(0.1)
         sc.inject(UNRELATED_ID, b"\x01\x02\x03", "unrelated")
         sc.sleep_until(max(t_bal + BALANCE_S, time.time() + AFTER_INJECTIONS_S))
-        assert sc.monitor is not None
-        mark = len(sc.monitor)
-        run.events["kill_hil"] = hil.signal(signal.SIGKILL)
-        hil.wait(10)
-        trip = sc.wait(lambda f, rec: isinstance(rec, DriverStatus) and rec.watchdog_tripped, 10,
-                       "the driver never reported WatchdogTripped after the controller was killed", proc="rig",
-                       since=mark)
-        run.events["watchdog_tripped"] = trip.t
+        sc.kill_controller_until_the_watchdog_trips(hil, "rig")
         time.sleep(0.3)
         rearm = encoded(MotorCommand(0.0, False, 5, 0))
-        mark = len(sc.monitor)
+        mark = sc.mark()
         sc.inject(IDS["MotorCommand"], rearm, "rearm_command")
         sc.wait(lambda f, rec: isinstance(rec, DriverStatus) and not rec.watchdog_tripped, 10,
                 "an Enable=0 command from cansend did not re-arm the driver", proc="rig", since=mark)
@@ -588,17 +608,7 @@ def run_hil_first(channel: str, outdir: Path, *, up: threading.Event | None = No
     scenario's, and nothing else runs while it balances.
     """
     with scenario(channel, "hil-first", outdir) as (sc, run):
-        try:
-            sc.open_bus()
-            sc.start_hil()
-            first = sc.wait(heartbeat_in("hil"), HIL_START_TIMEOUT_S, "hil never sent a heartbeat", proc="hil")
-            run.events["hil_up"] = first.t
-        finally:
-            if up is not None:
-                up.set()
-        if go is not None:
-            go.wait()
-        sc.realtime("hil")
+        sc.controller_first(up=up, go=go)
         rig = sc.start_rig("--theta0", "0.05")
         t_bal = sc.wait_balancing(RIG_START_TIMEOUT_S)
         sc.sleep_until(t_bal + INJECT_AFTER_S)
@@ -638,17 +648,7 @@ def run_restarts(channel: str, outdir: Path, *, up: threading.Event | None = Non
     send, stops and exits 1; the rig's watchdog trips. The interface comes back up; the rig is stopped.
     """
     with scenario(channel, "restarts", outdir) as (sc, run):
-        try:
-            sc.open_bus()
-            hil = sc.start_hil("--recover")
-            first = sc.wait(heartbeat_in("hil"), HIL_START_TIMEOUT_S, "hil never sent a heartbeat", proc="hil")
-            run.events["hil_up"] = first.t
-        finally:
-            if up is not None:
-                up.set()
-        if go is not None:
-            go.wait()
-        sc.realtime("hil")
+        hil = sc.controller_first("--recover", up=up, go=go)
         held = ("--theta0", "0", "--x0", "0.05", "--hold", "always")
         rig = sc.start_rig(*held)
         t_bal = sc.wait_balancing(RIG_START_TIMEOUT_S)
@@ -666,13 +666,7 @@ def run_restarts(channel: str, outdir: Path, *, up: threading.Event | None = Non
         sc.wait_balancing(RIG_START_TIMEOUT_S, since=mark, rig="rig2", event="balancing_again")
         sc.sleep_until(run.events["balancing_again"] + RESTART_BALANCE_S)
         # the controller dies and a new one takes over
-        mark = sc.mark()
-        run.events["kill_hil"] = hil.signal(signal.SIGKILL)
-        hil.wait(10)
-        trip = sc.wait(lambda f, rec: isinstance(rec, DriverStatus) and rec.watchdog_tripped, 10,
-                       "the driver never reported WatchdogTripped after the controller was killed", proc="rig2",
-                       since=mark)
-        run.events["watchdog_tripped"] = trip.t
+        sc.kill_controller_until_the_watchdog_trips(hil, "rig2")
         mark = sc.mark()
         sc.start_hil(key="hil2")
         first = sc.wait(heartbeat_in("hil"), HIL_START_TIMEOUT_S, "the new hil never sent a heartbeat", proc="hil2",
