@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import sys
 import threading
 import time
 import uuid
@@ -163,13 +164,24 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     return SimResult(node=node, rig=rig, timing=timing, summary=summary)
 
 
+# The GIL hand-off interval while the rig runs in a thread beside the controller [s]. CPython's 5 ms
+# default lets one thread keep the GIL that long when the other wants it (a loop catching up after a
+# stall, the rig integrating through one): the rig then sends nothing for several control periods and
+# the controller rightly stops on stale data. Measured on this machine at a noisy hour, 10 s runs of
+# hil sim at 1 kHz: balanced 8 of 10 with 5 ms, 10 of 10 with 0.2 ms, with fewer deadline misses.
+RIG_THREAD_SWITCH_INTERVAL_S = 2e-4
+
+
 @contextlib.contextmanager
 def rig_in_thread(rig: Rig, clock: Any, node: ControlNode) -> Iterator[threading.Thread]:
-    """The rig's real-time loop in a thread for the ``with`` block; at its end, however it ends, the
-    controller safe-stops, the rig gets 20 ms to take the 0 V command, and its thread is stopped."""
+    """The rig's real-time loop in a thread for the ``with`` block, with the GIL handed over every
+    :data:`RIG_THREAD_SWITCH_INTERVAL_S`; at its end, however it ends, the controller safe-stops, the rig
+    gets 20 ms to take the 0 V command, its thread is stopped and the interval restored."""
     done = threading.Event()
     thread = threading.Thread(target=run_realtime, args=(rig, clock), kwargs={"should_stop": done.is_set},
                               daemon=True, name="rig")
+    saved = sys.getswitchinterval()
+    sys.setswitchinterval(RIG_THREAD_SWITCH_INTERVAL_S)
     thread.start()
     try:
         yield thread
@@ -178,6 +190,7 @@ def rig_in_thread(rig: Rig, clock: Any, node: ControlNode) -> Iterator[threading
         time.sleep(0.02)
         done.set()
         thread.join(timeout=2.0)
+        sys.setswitchinterval(saved)
 
 
 def _pin_to_one_core() -> set[int] | None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import random
+import sys
 
 import can
 import numpy as np
@@ -119,3 +120,16 @@ def test_real_time_run_keeps_the_loop_going_and_reports_its_deadline_misses():
     if s["final_mode"] == "fault":  # a VM stall can starve the loop; then it must have said so
         assert "stale" in s["reason"] or "watchdog" in s["reason"]
     assert res.node.ctl.mode in (Mode.STOPPED, Mode.FAULT)
+
+
+@pytest.mark.realtime
+def test_the_rig_thread_gets_the_gil_handed_over_quickly_and_the_interval_is_restored():
+    from hil.sim import RIG_THREAD_SWITCH_INTERVAL_S
+
+    before = sys.getswitchinterval()
+    seen: list[float] = []
+    res = run_sim(P, cached_design("default"), SimConfig(duration=0.3, lockstep=False),
+                  should_stop=lambda: bool(seen.append(sys.getswitchinterval())))
+    assert res.summary["cycles"] > 0
+    assert seen and all(v == pytest.approx(RIG_THREAD_SWITCH_INTERVAL_S, rel=1e-3) for v in seen)  # microseconds inside
+    assert sys.getswitchinterval() == before
