@@ -46,7 +46,9 @@ def test_hil_run_balances_the_rig_on_a_bus_and_leaves_the_motor_off():
     holder, io, th = start_rig(ch, stop)
     # --no-tuning: the spin of the default tuning is for a controller alone on its core, not one sharing
     # the GIL with the rig's thread as here
-    args = build_parser().parse_args(["run", "-i", "virtual", "-c", ch, "--ignore-config", "--duration", "2",
+    # 4 s: the rig powers up at 0.5 s and the catch from 0.1 rad settles within 0.5 deg about 1.2 s later
+    # (with 2 s a loaded CI machine once ended the run still outside the band: stopped, not "balanced")
+    args = build_parser().parse_args(["run", "-i", "virtual", "-c", ch, "--ignore-config", "--duration", "4",
                                       "--rate", "200", "--no-tuning"])
     try:
         summary, node = run_controller(P, cached_design("default", rate=200.0), args, should_stop=lambda: False)
@@ -60,7 +62,8 @@ def test_hil_run_balances_the_rig_on_a_bus_and_leaves_the_motor_off():
     assert summary["frames"]["received"]["EncoderSample"] >= summary["cycles"] // 2
     assert summary["frames"]["sent"]["MotorCommand"] == summary["cycles"] + 3  # one a cycle, then the safe stop
     if summary["final_mode"] == "stopped":  # unless a VM stall starved it, it ran to the end balanced
-        assert summary["balanced"] and abs(summary["final_theta_rad"]) < 0.05
+        assert summary["balanced"] and abs(summary["final_theta_rad"]) < 0.05, \
+            {k: summary[k] for k in ("final_theta_rad", "final_x_m", "deadline_misses", "faults")}
     else:
         assert "stale" in summary["reason"] or "watchdog" in summary["reason"]
     rig = holder[0]
