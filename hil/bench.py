@@ -55,7 +55,7 @@ def _choices(allowed: Sequence[str]) -> Any:
 def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``bench`` on ``hil``'s subparsers (created with ``parser_class=hil.cli._Parser``)."""
     from hil.bus import add_bus_arguments
-    from hil.cli import _add_params_args, _positive
+    from hil.cli import _add_params_args, _positive, add_tuning_arguments
 
     b = subparsers.add_parser("bench", help="latency/jitter suite: the real loop against the rig, with the OS floor",
                               description=__doc__.split("\n\n")[0])
@@ -72,14 +72,8 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "default bus: udp_multicast inside a private network namespace)")
     b.add_argument("--bus-load", type=float, default=50.0, metavar="PCT", help="bus load share of the bitrate [%%]")
     b.add_argument("--line-bitrate", type=float, default=1e6, help="bitrate the load and the sweep refer to [bit/s]")
-    b.add_argument("--lead-us", type=float, default=100.0, help="deadline after the encoder frame's arrival [us]")
     b.add_argument("--stall-ms", type=float, default=10.0, help="a gap over this is a stall episode [ms]")
-    t = b.add_argument_group("loop tuning (default: the best measured, see docs/timing.md)")
-    t.add_argument("--no-tuning", action="store_true", help="start from every option off")
-    t.add_argument("--spin-us", type=float, default=None, help="spin this long before each deadline [us]")
-    t.add_argument("--timer-slack-ns", type=int, default=None, help="timer slack [ns] (prctl)")
-    t.add_argument("--fifo", type=int, default=None, metavar="PRIO", help="SCHED_FIFO priority (1-99)")
-    t.add_argument("--cpu", default=None, metavar="N[,M]", help="pin the loop (and the rig) to these CPUs")
+    t = add_tuning_arguments(b)  # hil run's options, and the bench's own below
     t.add_argument("--gc-freeze", action=argparse.BooleanOptionalAction, default=None, help="freeze the gc")
     t.add_argument("--prealloc", action=argparse.BooleanOptionalAction, default=None,
                    help="preallocate the loop's records")
@@ -100,21 +94,10 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def tuning_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    """The tuning dict the options describe (the default tuning, or none, with each option applied)."""
-    t = dict(NO_TUNING if args.no_tuning else DEFAULT_TUNING)
-    if args.spin_us is not None:
-        t["spin"] = args.spin_us * 1e-6
-    if args.timer_slack_ns is not None:
-        t["timer_slack_ns"] = args.timer_slack_ns if args.timer_slack_ns > 0 else None
-    if args.fifo is not None:
-        t["fifo_priority"] = args.fifo if args.fifo > 0 else None
-    if args.cpu is not None:
-        t["cpus"] = [int(c) for c in args.cpu.split(",")] if args.cpu else None
-    if args.gc_freeze is not None:
-        t["gc_freeze"] = args.gc_freeze
-    if args.prealloc is not None:
-        t["prealloc"] = args.prealloc
-    return t
+    """The tuning dict a bench case carries: ``hil run``'s reading of the same options, as a dict."""
+    from hil.cli import tuning_from_args as run_tuning
+
+    return run_tuning(args).as_dict()
 
 
 def tuning_variants(best: dict[str, Any], *, fifo: int = 80, cpu: int | None = None) -> list[tuple[dict, bool]]:

@@ -75,8 +75,11 @@ def _add_design_args(p: argparse.ArgumentParser, *, frozen: bool = False) -> Non
     p.add_argument("--r", type=_positive, default=None, help="R (default 0.1)")
 
 
-def add_tuning_arguments(p: argparse.ArgumentParser) -> None:
-    """Loop tuning options; the default is the best measured tuning (hil.loop.BEST_TUNING, docs/timing.md)."""
+def add_tuning_arguments(p: argparse.ArgumentParser) -> Any:
+    """Loop tuning options; the default is the best measured tuning (hil.loop.BEST_TUNING, docs/timing.md).
+
+    Returns the argument group, for commands that add options of their own to it (``hil bench``).
+    """
     t = p.add_argument_group("loop tuning (default: the best measured; see docs/timing.md)")
     t.add_argument("--no-tuning", action="store_true", help="plain sleeping, OS defaults")
     t.add_argument("--spin-us", type=float, default=None, help="spin this long before each deadline [us]")
@@ -86,10 +89,12 @@ def add_tuning_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--lead-us", type=float, default=100.0,
                    help="lock the cycle's phase this long after the encoder frame's arrival [us] (default 100; "
                         "negative: free-running deadlines, the sample then waits up to a period)")
+    return t
 
 
 def tuning_from_args(args: argparse.Namespace) -> Any:
-    """The :class:`hil.loop.Tuning` of :func:`add_tuning_arguments` options."""
+    """The :class:`hil.loop.Tuning` of :func:`add_tuning_arguments` options (and ``--[no-]gc-freeze`` and
+    ``--[no-]prealloc`` where a command adds them)."""
     import dataclasses
 
     from hil.loop import BEST_TUNING, Tuning
@@ -109,6 +114,9 @@ def tuning_from_args(args: argparse.Namespace) -> Any:
             changes["cpus"] = tuple(int(c) for c in args.cpu.split(","))
         except ValueError:
             raise HilError(f"--cpu expects CPU numbers like 1 or 0,1, got {args.cpu!r}") from None
+    for key in ("gc_freeze", "prealloc"):
+        if getattr(args, key, None) is not None:
+            changes[key] = bool(getattr(args, key))
     return dataclasses.replace(t, **changes)
 
 

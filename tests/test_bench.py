@@ -299,3 +299,22 @@ def test_build_cases_product_and_usage_errors(capsys):
     with pytest.raises(SystemExit) as err:
         main(["--duration", "1", "--cycles", "100"])
     assert err.value.code == 2
+
+
+@pytest.mark.parametrize("options", [[], ["--no-tuning"], ["--spin-us", "50", "--cpu", "1"], ["--fifo", "80"],
+                                     ["--no-tuning", "--timer-slack-ns", "1"]])
+def test_bench_and_run_read_the_shared_tuning_options_alike(options):
+    from hil.bench import tuning_from_args as bench_tuning
+    from hil.cli import build_parser, tuning_from_args
+
+    parser = build_parser()
+    run = tuning_from_args(parser.parse_args(["run", "-i", "virtual", "-c", "x", *options]))
+    assert bench_tuning(parser.parse_args(["bench", *options])) == run.as_dict()
+
+
+def test_the_bench_adds_its_own_gc_and_prealloc_switches_to_them():
+    from hil.bench import tuning_from_args as bench_tuning
+    from hil.cli import build_parser
+
+    t = bench_tuning(build_parser().parse_args(["bench", "--no-tuning", "--gc-freeze"]))
+    assert (t["gc_freeze"], t["prealloc"], t["spin"]) == (True, False, 0.0)
