@@ -334,12 +334,21 @@ def test_stopping_the_rig_stops_the_controller_on_stale_encoder_data(hil_first: 
     assert report is not None, f"no JSON from hil: {run.hil_stdout[-500:]!r}"
     assert report["final_mode"] == "fault" and not report["balanced"]
     assert report["reason"].startswith("encoder data stale"), report["reason"]
-    last_sample = run.frames_of("EncoderSample")[-1].t
-    after = [(f, rec) for f, rec in run.decoded("MotorCommand") if f.t > last_sample]
+    samples = run.decoded("EncoderSample")
+    last_sample = samples[-1][0].t
+    commands = run.decoded("MotorCommand")
+    after = [(f, rec) for f, rec in commands if f.t > last_sample]
     first_off = next(f for f, rec in after if not rec.enable)
+    # Stale means no *accepted* sample for the stale time: the clock runs from the last sample the
+    # controller took (its commands' SampleRef), which is the last on the bus unless the innovation
+    # gate refused the final ones (a CI run had the last two refused: the stop came 439 ms after the
+    # last sample on the bus and 515 ms after the last one taken).
+    ref = next(rec.sample_ref for f, rec in reversed(commands) if f.t < first_off.t)
+    taken = max(f.t for f, rec in samples if rec.counter == ref and f.t < first_off.t)
+    waited = first_off.t - taken
+    assert waited >= STALE_TIME_S - 0.005, f"stopped {waited * 1e3:.0f} ms after the last sample it took"
     delay = first_off.t - last_sample
-    assert STALE_TIME_S - 0.005 <= delay <= STALE_TIME_S + 5.0 / RATE_HZ + VM_SLACK_S, \
-        f"stopped {delay * 1e3:.0f} ms after the last sample"
+    assert delay <= STALE_TIME_S + 5.0 / RATE_HZ + VM_SLACK_S, f"stopped {delay * 1e3:.0f} ms after the last sample"
     assert all(not rec.enable and rec.voltage == 0 for f, rec in after if f.t >= first_off.t)
     assert len([1 for f, rec in after if f.t >= first_off.t]) >= 3, "the safe stop repeats 0 V"
     assert run.decoded("HeartbeatHil")[-1][1].state == NodeState.FAULT
