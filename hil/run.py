@@ -51,7 +51,10 @@ def run_summary(node: ControlNode, timing: LoopTiming, wall: float) -> dict[str,
         "deadline_misses": timing.misses,
         "skipped_cycles": timing.skipped,
         "frames": {"sent": dict(node.rig.tx), "received": dict(node.rig.rx),
-                   "samples_lost_by_counter": node.rig.sample_counter.lost, "io": dict(node.rig.io.stats)},
+                   "samples_lost_by_counter": node.rig.sample_counter.lost, "io": dict(node.rig.io.stats),
+                   # decoded samples the controller would not take: outside its innovation gate, or a jump
+                   # beyond what the physics allows since the last one taken (each a predict-only cycle)
+                   "samples_refused": {"innovation_gate": ctl.gated, "implausible": ctl.gate.rejected}},
         "bus_state": node.rig.io.state(),
         "last_bus_error": node.rig.io.last_error,
         "compute_us": percentiles_us(compute),

@@ -61,6 +61,9 @@ def test_hil_run_balances_the_rig_on_a_bus_and_leaves_the_motor_off():
     assert 0 < summary["sample_age_us"]["p50"] < 5000  # the frame's bus stamp is before its use, by < 1 period
     assert summary["frames"]["received"]["EncoderSample"] >= summary["cycles"] // 2
     assert summary["frames"]["sent"]["MotorCommand"] == summary["cycles"] + 3  # one a cycle, then the safe stop
+    refused = summary["frames"]["samples_refused"]
+    assert set(refused) == {"innovation_gate", "implausible"}
+    assert sum(refused.values()) <= summary["frames"]["received"]["EncoderSample"]
     if summary["final_mode"] == "stopped":  # unless a VM stall starved it, it ran to the end balanced
         assert summary["balanced"] and abs(summary["final_theta_rad"]) < 0.05, \
             {k: summary[k] for k in ("final_theta_rad", "final_x_m", "deadline_misses", "faults")}
