@@ -32,16 +32,14 @@ class MotorDriver:
     rejected: int = 0
     accepted: int = 0
     trips: int = 0
-    counter: RollingCounter = field(default_factory=lambda: RollingCounter(bits=4))
+    counter: RollingCounter = field(default_factory=lambda: RollingCounter(bits=4, follow_jumps=True))
 
     def __post_init__(self) -> None:
         self.counter.max_gap = self.params.counter_max_gap
 
     def on_command(self, cmd: MotorCommand, now: float) -> str:
         """Take a decoded command at time ``now``; returns ``ok`` or the rejection reason."""
-        verdict = self.counter.check(cmd.counter)
-        if verdict == "jump":
-            self.counter.last = cmd.counter  # resynchronise; this frame still does not count
+        verdict = self.counter.check(cmd.counter)  # a jump resynchronises; that frame still does not count
         if verdict != "ok":
             self.rejected += 1
             return f"bad_counter_{verdict}"

@@ -75,7 +75,7 @@ class RigInterface:
 
     def __init__(self, io: FrameIO, codec: Codec, enc: Encoders, *, max_sample_gap: int = 10) -> None:
         self.io, self.codec, self.enc = io, codec, enc
-        self.sample_counter = RollingCounter(bits=8, max_gap=max_sample_gap)
+        self.sample_counter = RollingCounter(bits=8, max_gap=max_sample_gap, follow_jumps=True)
         self.command_counter = 0
         self.rx: Counter[str] = Counter()
         self.tx: Counter[str] = Counter()
@@ -103,10 +103,8 @@ class RigInterface:
                 verdict = self.sample_counter.check(rec.counter)
                 if verdict != "ok":
                     # a repeat or a late frame (duplicated, reordered, stale) or a jump (a corrupted
-                    # counter, a restarted node): drop it; after a jump follow the new counter, so one
-                    # bad counter costs one sample
-                    if verdict == "jump":
-                        self.sample_counter.last = rec.counter
+                    # counter, a restarted node): drop it; the counter follows a jump, so one bad
+                    # counter costs one sample
                     self.rx["counter_jump" if verdict == "jump" else "stale_sample"] += 1
                     continue
                 self.rx["EncoderSample"] += 1

@@ -32,3 +32,11 @@ def test_a_frame_behind_the_last_one_is_late_not_a_jump():
     assert c.check(98) == "late"
     assert c.check(160) == "jump"
     assert c.last == 100
+
+
+def test_a_counter_that_follows_jumps_takes_the_frame_after_a_jump():
+    c = RollingCounter(bits=4, max_gap=3, follow_jumps=True)
+    c.check(1)
+    assert c.check(9) == "jump"  # the jumping frame does not count...
+    assert c.check(10) == "ok" and c.lost == 0  # ...the next one does
+    assert c.check(7) == "late" and c.last == 10  # a late frame is not followed

@@ -12,13 +12,15 @@ class RollingCounter:
     A frame is accepted when the counter advanced by 1..``max_gap`` (gap - 1 frames were lost);
     a repeat (advance 0), a late frame (behind the last one by at most ``max_gap``: duplicated or
     reordered) or a larger jump is rejected. The first frame, and the first after :meth:`reset`, is
-    always accepted.
+    always accepted. With ``follow_jumps`` a jump resynchronises the counter (the jumping frame still
+    does not count, the next one does): one corrupted counter or a restarted sender costs one frame.
     """
 
     bits: int
     max_gap: int = 1
     last: int | None = None
     lost: int = 0
+    follow_jumps: bool = False
 
     @property
     def modulo(self) -> int:
@@ -37,7 +39,11 @@ class RollingCounter:
         if step == 0:
             return "repeat"
         if step > self.max_gap:
-            return "late" if step >= self.modulo - self.max_gap else "jump"
+            if step >= self.modulo - self.max_gap:
+                return "late"
+            if self.follow_jumps:
+                self.last = value
+            return "jump"
         self.lost += step - 1
         self.last = value
         return "ok"
