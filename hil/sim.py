@@ -31,7 +31,7 @@ from hil.bus import FrameIO, open_bus, wall_offset
 from hil.control_node import ControlNode
 from hil.controller import Controller, Mode, Supervision
 from hil.design import Design
-from hil.loop import LoopTiming, RealClock, SimClock, run_fixed_rate
+from hil.loop import LoopTiming, RealClock, SimClock, Tuning, run_fixed_rate, tuned
 from hil.params import RigParams
 from hil.protocol import default_codec
 from hil.rig_io import DROPPED, RigInterface, wrap_angle
@@ -127,7 +127,8 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             # Real time, in one process: both threads on one core. The GIL lets only one run at a time
             # anyway; on one core a stall of the (virtual) CPU freezes rig and controller together,
             # where on two the rig could freeze alone and the controller would rightly see stale data.
-            saved_affinity = _pin_to_one_core() if cfg.single_core else None
+            one_core = cfg.single_core and hasattr(os, "sched_getaffinity")
+            pin = Tuning(cpus=(max(os.sched_getaffinity(0)),)) if one_core else Tuning()
             notifier = can.Notifier(tap, [logger]) if tap is not None else None
 
             def cycle(k: int, t: float) -> bool:
@@ -138,14 +139,12 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                 return True
 
             try:
-                with rig_in_thread(rig, clock, node):
+                with tuned(pin), rig_in_thread(rig, clock, node):  # the rig thread inherits the pinning
                     timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=clock.now() + 0.01,
                                             should_stop=stop_requested)
             finally:
                 if notifier is not None:
                     notifier.stop()
-                if saved_affinity is not None:
-                    os.sched_setaffinity(0, saved_affinity)
         if cfg.lockstep:
             node.safe_stop(clock.now(), "end of run")
             rig.poll(clock.now())
@@ -191,15 +190,6 @@ def rig_in_thread(rig: Rig, clock: Any, node: ControlNode) -> Iterator[threading
         done.set()
         thread.join(timeout=2.0)
         sys.setswitchinterval(saved)
-
-
-def _pin_to_one_core() -> set[int] | None:
-    """Pin the calling thread (and threads it starts later) to one allowed CPU; returns the old set."""
-    if not hasattr(os, "sched_setaffinity"):
-        return None
-    old = os.sched_getaffinity(0)
-    os.sched_setaffinity(0, {max(old)})
-    return old
 
 
 def frame_counts(node: ControlNode, rig: Rig) -> dict[str, Any]:
