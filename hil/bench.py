@@ -267,17 +267,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m hil.bench ...``: the ``bench`` subcommand on its own."""
-    from hil.cli import _Parser
+    """``python -m hil.bench ...``: ``hil bench ...`` (the same parser, errors and exit codes)."""
+    from hil.cli import main as hil_main
 
-    parser = _Parser(prog="hil")
-    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
-    add_bench_parser(sub)
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] != "bench":
         argv = ["bench", *argv]
-    args = parser.parse_args(argv)
-    return cmd_bench(args)
+    return hil_main(argv)
 
 
 if __name__ == "__main__":  # pragma: no cover

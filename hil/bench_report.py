@@ -14,12 +14,22 @@ import numpy as np
 
 from hil.bench_stats import dist_us, frame_loss, in_windows, latency_samples_stats, loop_stats, pair_first
 
-ENC_COUNTER_BYTE, CMD_REF_BYTE = 6, 3  # EncoderSample.Counter bits 48-55, MotorCommand.SampleRef bits 24-31
 
+def _select(records: list[tuple], *, rx: int, frame_id: int, field: str, backend: bool = False) -> tuple[np.ndarray,
+                                                                                                      np.ndarray]:
+    """(times, values of record ``field``) of the frames on ``frame_id`` sent (rx 0) or received (rx 1),
+    decoded with the protocol's codec; frames that do not decode are left out."""
+    from hil.errors import ProtocolError
+    from hil.protocol import default_codec
 
-def _select(records: list[tuple], *, rx: int, frame_id: int, byte: int, backend: bool = False) -> tuple[np.ndarray,
-                                                                                                    np.ndarray]:
-    rows = [(r[4] if backend else r[0], r[3][byte]) for r in records if r[1] == rx and r[2] == frame_id]
+    codec = default_codec()
+    rows = []
+    for r in records:
+        if r[1] == rx and r[2] == frame_id:
+            try:
+                rows.append((r[4] if backend else r[0], getattr(codec.decode(frame_id, r[3]), field)))
+            except ProtocolError:
+                continue
     if not rows:
         return np.zeros(0), np.zeros(0, dtype=int)
     t, k = zip(*rows)
@@ -51,10 +61,10 @@ def case_figures(c: dict[str, Any], raw: dict[str, Any], cyc_lat: np.ndarray | N
     compute = {**stages, "stages_total": dist_us(total), "cycle": dist_us(timing.compute)}
 
     ctl, rig = raw["ctl"], raw["rig"]
-    enc_tx = _select(rig, rx=0, frame_id=enc_id, byte=ENC_COUNTER_BYTE)
-    enc_arrival = _select(ctl, rx=1, frame_id=enc_id, byte=ENC_COUNTER_BYTE, backend=True)
-    cmd_tx = _select(ctl, rx=0, frame_id=cmd_id, byte=CMD_REF_BYTE)
-    cmd_rx = _select(rig, rx=1, frame_id=cmd_id, byte=CMD_REF_BYTE)
+    enc_tx = _select(rig, rx=0, frame_id=enc_id, field="counter")
+    enc_arrival = _select(ctl, rx=1, frame_id=enc_id, field="counter", backend=True)
+    cmd_tx = _select(ctl, rx=0, frame_id=cmd_id, field="sample_ref")
+    cmd_rx = _select(rig, rx=1, frame_id=cmd_id, field="sample_ref")
     counters = tel["sample_counter"].astype(int)
     new = np.ones(counters.size, dtype=bool)
     new[1:] = counters[1:] != counters[:-1]
