@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from firmware_sim.rig import Rig, run_realtime
 from hil import params as params_mod
 from hil.bus import FrameIO, add_bus_arguments, bus_from_args, filter_ids, id_filters
-from hil.cli import _finite, _Parser, _positive, add_fault_arguments, faults_from_args
+from hil.cli import _finite, _Parser, _positive, add_fault_arguments, faults_from_args, tuning_from_args
 from hil.errors import HilError
 from hil.loop import RealClock, Tuning, TuningError, tuned
 from hil.protocol import default_codec
@@ -69,6 +69,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.overrides:
             p = params_mod.override(p, args.overrides)
         faults = faults_from_args(args)
+        tuning = tuning_from_args(args, base=Tuning())  # hil run's reading of --timer-slack-ns/--fifo/--cpu
         bus = bus_from_args(args, can_filters=rig_filters())
     except HilError as err:
         print(f"firmware-sim: error: {err}", file=sys.stderr)
@@ -89,9 +90,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     until = clock.now() + args.duration if args.duration else None
     wall0 = time.perf_counter()
-    cpus = tuple(int(c) for c in args.cpu.split(",")) if args.cpu else None
     try:
-        with tuned(Tuning(timer_slack_ns=args.timer_slack_ns, fifo_priority=args.fifo, cpus=cpus)):
+        with tuned(tuning):
             run_realtime(rig, clock, until=until, should_stop=lambda: bool(stop), max_gap=args.stall_gap)
     except TuningError as err:
         print(f"firmware-sim: error: {err}", file=sys.stderr)

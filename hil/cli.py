@@ -92,16 +92,18 @@ def add_tuning_arguments(p: argparse.ArgumentParser) -> Any:
     return t
 
 
-def tuning_from_args(args: argparse.Namespace) -> Any:
+def tuning_from_args(args: argparse.Namespace, base: Any = None) -> Any:
     """The :class:`hil.loop.Tuning` of :func:`add_tuning_arguments` options (and ``--[no-]gc-freeze`` and
-    ``--[no-]prealloc`` where a command adds them)."""
+    ``--[no-]prealloc`` where a command adds them), applied to ``base`` (default: ``BEST_TUNING``, or
+    none with ``--no-tuning``). Options a command does not have are left as ``base`` has them;
+    :class:`HilError` for a bad value."""
     import dataclasses
 
     from hil.loop import BEST_TUNING, Tuning
 
-    t = Tuning() if args.no_tuning else BEST_TUNING
+    t = base if base is not None else Tuning() if args.no_tuning else BEST_TUNING
     changes: dict[str, Any] = {}
-    if args.spin_us is not None:
+    if getattr(args, "spin_us", None) is not None:
         changes["spin"] = max(0.0, args.spin_us) * 1e-6
     if args.timer_slack_ns is not None:
         changes["timer_slack_ns"] = args.timer_slack_ns if args.timer_slack_ns > 0 else None

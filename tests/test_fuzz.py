@@ -372,6 +372,9 @@ LONG = "p" * 300  # longer than a file name may be (NAME_MAX 255)
     ["firmware_sim.cli", "-i", "virtual", "-c", "x", "--duration", "0"],
     ["firmware_sim.cli", "-i", "virtual", "-c", "x", "--bus-kwargs", "=1"],
     ["firmware_sim.cli", "-i", "no-such-interface", "-c", "x"],
+    ["firmware_sim.cli", "-i", "virtual", "-c", "x", "--cpu", "a"],
+    ["firmware_sim.cli", "-i", "virtual", "-c", "x", "--fifo", "0"],
+    ["hil.bench", "--fifo", "0"],
     pytest.param(["firmware_sim.cli", "-i", "virtual", "-c", "x", "--params", LONG],
                  id="firmware-sim-params-name-too-long"),
 ])
