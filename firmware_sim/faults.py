@@ -282,9 +282,10 @@ class FaultyIO:
 
     def _corrupt(self, data: bytes, rng: random.Random, bits: int, keep_crc: bool) -> bytes:
         b = bytearray(data)
-        payload_bits = 56 if keep_crc else 64  # keep: flip only outside the CRC byte, then recompute it
+        crc = self.codec.crc_bits(self.encoder_id) if keep_crc else range(0)
+        flippable = [k for k in range(8 * len(b)) if k not in crc]  # keep: flip outside the CRC, then reseal
         for _ in range(max(1, bits)):
-            k = rng.randrange(payload_bits)
+            k = flippable[rng.randrange(len(flippable))]
             b[k // 8] ^= 1 << (k % 8)
         if keep_crc:
             b = bytearray(self.codec.reseal(self.encoder_id, bytes(b)))

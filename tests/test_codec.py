@@ -136,3 +136,18 @@ def test_reseal_makes_an_altered_frame_pass_the_crc_again(rec, bit):
     resealed = codec.reseal(arb, bytes(altered))
     assert resealed[:7] == bytes(altered[:7])
     codec.decode(arb, resealed)  # no ProtocolError: the CRC holds
+
+
+def test_crc_bits_name_the_field_that_the_crc_check_reads():
+    """Flipping a bit inside crc_bits breaks only the CRC (reseal mends it); heartbeats have none."""
+    for rec in (EncoderSample(5, -7, 3), MotorCommand(1.5, True, 2, 9)):
+        arb, data = codec.encode(rec)
+        bits = codec.crc_bits(arb)
+        assert len(bits) == 8 and bits.stop <= 8 * len(data)
+        for k in bits:
+            altered = bytearray(data)
+            altered[k // 8] ^= 1 << (k % 8)
+            with pytest.raises(ProtocolError, match="CRC"):
+                codec.decode(arb, bytes(altered))
+            assert codec.reseal(arb, bytes(altered)) == data
+    assert codec.crc_bits(codec.frame_id("HeartbeatHil")) == range(0)

@@ -261,6 +261,11 @@ class Codec:
         mc = self._codec_for(rec)
         return mc.frame_id, mc.encode(rec)
 
+    def crc_bits(self, arbitration_id: int) -> range:
+        """The payload bit positions (little-endian bit numbering) of a message's CRC field; empty without one."""
+        crc = self._by_id[arbitration_id].crc
+        return range(crc.start, crc.start + crc.length) if crc is not None else range(0)
+
     def reseal(self, arbitration_id: int, data: bytes) -> bytes:
         """``data`` with its CRC field recomputed (a frame altered on purpose that must still pass the CRC)."""
         mc = self._by_id[arbitration_id]
