@@ -58,6 +58,7 @@ class SimConfig:
     faults: list[Fault] = field(default_factory=list)
     hold: str = "off"  # the rig's simulated assistant (firmware_sim.rig.Rig)
     recover: bool = False  # the controller re-arms after stale data or a limit
+    switch_interval: float | None = None  # real time: the GIL hand-off [s] (None: RIG_THREAD_SWITCH_INTERVAL_S)
 
 
 @dataclass
@@ -139,7 +140,8 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                 return True
 
             try:
-                with tuned(pin), rig_in_thread(rig, clock, node):  # the rig thread inherits the pinning
+                # the rig thread inherits the pinning
+                with tuned(pin), rig_in_thread(rig, clock, node, switch_interval=cfg.switch_interval):
                     timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=clock.now() + 0.01,
                                             should_stop=stop_requested)
             finally:
@@ -172,15 +174,17 @@ RIG_THREAD_SWITCH_INTERVAL_S = 2e-4
 
 
 @contextlib.contextmanager
-def rig_in_thread(rig: Rig, clock: Any, node: ControlNode) -> Iterator[threading.Thread]:
+def rig_in_thread(rig: Rig, clock: Any, node: ControlNode, *,
+                  switch_interval: float | None = None) -> Iterator[threading.Thread]:
     """The rig's real-time loop in a thread for the ``with`` block, with the GIL handed over every
-    :data:`RIG_THREAD_SWITCH_INTERVAL_S`; at its end, however it ends, the controller safe-stops, the rig
-    gets 20 ms to take the 0 V command, its thread is stopped and the interval restored."""
+    ``switch_interval`` [s] (default :data:`RIG_THREAD_SWITCH_INTERVAL_S`); at its end, however it ends, the
+    controller safe-stops, the rig gets 20 ms to take the 0 V command, its thread is stopped and the
+    interval restored."""
     done = threading.Event()
     thread = threading.Thread(target=run_realtime, args=(rig, clock), kwargs={"should_stop": done.is_set},
                               daemon=True, name="rig")
     saved = sys.getswitchinterval()
-    sys.setswitchinterval(RIG_THREAD_SWITCH_INTERVAL_S)
+    sys.setswitchinterval(RIG_THREAD_SWITCH_INTERVAL_S if switch_interval is None else switch_interval)
     thread.start()
     try:
         yield thread

@@ -5,8 +5,8 @@
 
 Runs ``hil.sim.run_sim`` in real time, the intervals interleaved (one run of each per pair, so both see the
 same hour of this shared machine), and prints JSON: per interval, how many runs ended balanced, their
-deadline misses and host stalls, and each run's stop reason. The interval under test replaces
-``hil.sim.RIG_THREAD_SWITCH_INTERVAL_S`` for its run; 5000 us is CPython's default.
+deadline misses and host stalls, and each run's stop reason. The interval under test is the run's
+``SimConfig.switch_interval`` (default ``hil.sim.RIG_THREAD_SWITCH_INTERVAL_S``); 5000 us is CPython's.
 """
 
 from __future__ import annotations
@@ -36,8 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     runs: dict[float, list[dict]] = {i: [] for i in intervals}
     for _ in range(args.pairs):
         for interval in intervals:
-            sim.RIG_THREAD_SWITCH_INTERVAL_S = interval
-            s = sim.run_sim(p, design, sim.SimConfig(duration=args.duration, rate=args.rate, lockstep=False)).summary
+            cfg = sim.SimConfig(duration=args.duration, rate=args.rate, lockstep=False, switch_interval=interval)
+            s = sim.run_sim(p, design, cfg).summary
             runs[interval].append({"balanced": s["balanced"], "reason": s["reason"],
                                    "deadline_misses": s["deadline_misses"], "host_stalls": s["host_stalls"]["count"]})
             print(f"{interval * 1e6:g} us: {runs[interval][-1]}", file=sys.stderr, flush=True)
