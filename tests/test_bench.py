@@ -139,12 +139,8 @@ def test_episodes_of_mask():
 
 # -- a deliberately slowed loop --------------------------------------------------------------------
 
-class _SlowClock(SimClock):
-    pass
-
-
 def test_slowed_loop_on_sim_clock_is_reported_as_missing_deadlines():
-    clock = _SlowClock()
+    clock = SimClock()
 
     def cycle(k, t):
         if k % 10 == 5:
@@ -154,7 +150,7 @@ def test_slowed_loop_on_sim_clock_is_reported_as_missing_deadlines():
     timing = run_fixed_rate(clock, P, cycle, cycles=1000)
     s = loop_stats(timing.scheduled, timing.started, P)
     slowed = len([k for k in range(1000) if k % 10 == 5])
-    assert s["misses"] >= 0.9 * slowed * 0.9  # every slowed cycle costs the next deadline
+    assert s["misses"] == timing.skipped == slowed  # every slowed cycle costs the next deadline, exactly
     assert s["stalls"]["episodes"] == 0
 
 
@@ -309,7 +305,17 @@ def test_bench_and_run_read_the_shared_tuning_options_alike(options):
 
     parser = build_parser()
     run = tuning_from_args(parser.parse_args(["run", "-i", "virtual", "-c", "x", *options]))
-    assert bench_tuning(parser.parse_args(["bench", *options])) == run.as_dict()
+    bench = bench_tuning(parser.parse_args(["bench", *options]))
+    assert bench == run.as_dict()
+    expected = {"--spin-us": ("spin", 50e-6), "--cpu": ("cpus", [1]), "--fifo": ("fifo_priority", 80),
+                "--timer-slack-ns": ("timer_slack_ns", 1)}
+    for flag, (key, value) in expected.items():  # each option given lands in its field
+        if flag in options:
+            assert bench[key] == pytest.approx(value)
+    base = {"spin": 0.0, "timer_slack_ns": None} if "--no-tuning" in options else {"spin": 200e-6, "timer_slack_ns": 1}
+    for key, value in base.items():  # and the others keep the base tuning's
+        if not any(expected[f][0] == key for f in options if f in expected):
+            assert bench[key] == value
 
 
 def test_the_bench_adds_its_own_gc_and_prealloc_switches_to_them():

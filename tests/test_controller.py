@@ -22,12 +22,13 @@ def reading(t: float, theta: float, x: float = 0.0, counter: int = 0, **kw) -> R
                    samples_new=1, **kw)
 
 
-def controller(dwell: float | None = 0.0) -> Controller:
-    """A controller; by default it catches at the first sample in the catch region (no dwell)."""
+def controller(dwell: float | None = 0.0, **supervision: object) -> Controller:
+    """A controller; by default it catches at the first sample in the catch region (no dwell).
+    ``supervision``: other :class:`Supervision` fields to change."""
     import dataclasses
 
     sup = SUP if dwell is None else dataclasses.replace(SUP, catch_dwell=dwell)
-    return Controller(cached_design("default"), sup)
+    return Controller(cached_design("default"), dataclasses.replace(sup, **supervision))
 
 
 def test_idle_until_data_then_armed_then_balancing_within_the_catch_angle():
@@ -80,12 +81,13 @@ def test_limits_end_in_a_safe_stop(theta, x, reason):
 
 
 def test_an_implausible_jump_is_rejected_as_a_lost_sample():
-    c = controller()
+    c = controller(innovation_gate=math.inf)  # the physics bound alone (the innovation gate would catch it first)
     c.update(0.0, 0.001, reading(0.0, 0.0))
     c.update(0.001, 0.001, reading(0.001, 0.0, counter=1))
     updates = c.estimator.updates
     c.update(0.002, 0.001, reading(0.002, 0.4, counter=2))  # 0.4 rad in 1 ms: a glitch, not physics
-    assert c.gate.rejected + c.gated == 1 and c.estimator.updates == updates and c.mode == Mode.BALANCING
+    assert (c.gate.rejected, c.gated) == (1, 0)
+    assert c.estimator.updates == updates and c.mode == Mode.BALANCING
     c.update(0.003, 0.001, reading(0.003, 0.001, counter=3))
     assert c.estimator.updates == updates + 1
 

@@ -206,7 +206,9 @@ def encoder_frames(wire: WireLog) -> list[tuple[float, EncoderSample | None, str
 def test_every_fault_of_the_catalogue_is_described_and_parses_with_its_defaults():
     for name, (defaults, text) in FAULTS.items():
         f = parse_fault(name)
-        assert text and f.params == {} and all(f.get(k) == v for k, v in defaults.items())
+        assert text and f.params == {} and (f.start, f.duration) == (0.0, math.inf)  # from the start, for good
+        for key, value in defaults.items():  # each default is itself a value the spec parser accepts
+            assert parse_fault(f"{name}:{key}={value}").get(key) == value
 
 
 def test_drop_loses_the_requested_fraction_of_encoder_frames_within_binomial_bounds():

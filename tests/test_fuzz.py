@@ -110,6 +110,12 @@ def test_the_codec_drops_a_frame_only_for_a_listed_reason(frame: can.Message):
 def test_the_summary_reports_every_controller_key_but_the_accepted_kinds_as_dropped():
     accepted = {"EncoderSample", "DriverStatus", "Heartbeat_hil", "Heartbeat_encoder", "Heartbeat_driver"}
     assert set(DROPPED) == CONTROLLER_KEYS - accepted
+    faults = [parse_fault("duplicate-encoder:rate=0.3"), parse_fault("corrupt-encoder:rate=0.1,crc=break")]
+    res = run_sim(P, cached_design("default"), SimConfig(duration=0.3, faults=faults))
+    frames = res.summary["frames"]["controller"]
+    from_rx = {k: v for k, v in frames["received"].items() if k not in accepted}
+    assert {"stale_sample", "bad_crc"} <= set(from_rx)
+    assert {k: v for k, v in frames["dropped"].items() if k in DROPPED} == from_rx
 
 
 @FUZZ
@@ -321,7 +327,7 @@ def test_a_random_fault_spec_parses_to_a_sane_fault_or_raises_a_params_error(spe
 
 
 @settings(max_examples=80, deadline=None)
-@given(specs.filter(lambda s: "foreign-command" not in s))  # its voltage is a known bug: test_faults.py
+@given(specs)
 def test_a_fault_that_parses_runs_in_the_rig_without_raising(spec: str):
     try:
         f = parse_fault(spec)

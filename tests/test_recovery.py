@@ -23,6 +23,7 @@ def test_the_assistant_holds_the_pendulum_until_the_driver_is_enabled():
     truth = res.node.telemetry.array()
     released_at = res.node.ctl.balance_start
     held = truth["t"] < released_at
+    assert held.sum() > 10, "it was held for a while before the catch"
     assert (truth["theta_true"][held] == 0.2).all() and (truth["x_true"][held] == 0.0).all()
 
 

@@ -62,7 +62,7 @@ def test_hil_run_balances_the_rig_on_a_bus_and_leaves_the_motor_off():
     assert summary["frames"]["received"]["EncoderSample"] >= summary["cycles"] // 2
     assert summary["frames"]["sent"]["MotorCommand"] == summary["cycles"] + 3  # one a cycle, then the safe stop
     refused = summary["frames"]["samples_refused"]
-    assert set(refused) == {"innovation_gate", "implausible"}
+    assert refused == {"innovation_gate": node.ctl.gated, "implausible": node.ctl.gate.rejected}
     assert sum(refused.values()) <= summary["frames"]["received"]["EncoderSample"]
     if summary["final_mode"] == "stopped":  # unless a VM stall starved it, it ran to the end balanced
         assert summary["balanced"] and abs(summary["final_theta_rad"]) < 0.05, \
