@@ -171,14 +171,16 @@ def run_case_child(case: dict[str, Any], timeout_pad: float = 60.0) -> dict[str,
         proc = subprocess.run(_case_command(case), capture_output=True, text=True, env=env,
                               timeout=duration + timeout_pad)
     except PermissionError as err:
-        return {"label": case["label"], "error": str(err), "usage": True}
+        return {"label": case["label"], "rate_hz": case["rate"], "error": str(err), "usage": True}
     except subprocess.TimeoutExpired:
-        return {"label": case["label"], "error": "case timed out"}
+        return {"label": case["label"], "rate_hz": case["rate"], "error": "case timed out"}
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
     if not lines:
-        return {"label": case["label"], "error": f"no result (exit {proc.returncode}): {proc.stderr.strip()[-500:]}"}
+        return {"label": case["label"], "rate_hz": case["rate"],
+                "error": f"no result (exit {proc.returncode}): {proc.stderr.strip()[-500:]}"}
     out = json.loads(lines[-1])
     out.setdefault("label", case["label"])
+    out.setdefault("rate_hz", case["rate"])
     if "error" in out and out["error"].startswith("tuning:"):
         out["usage"] = True
     return out
@@ -194,7 +196,9 @@ def sweep_summary(results: list[dict[str, Any]], thresholds: dict[str, float | N
     rows = []
     for rate in sorted({r["rate_hz"] for r in results if "rate_hz" in r}):
         at = [r for r in results if r.get("rate_hz") == rate]
-        fails = [f for r in at for f in check_thresholds(r, **thresholds)]
+        # a case that did not run does not hold: it fails with its error
+        fails = [f for r in at for f in ([f"case failed: {r['error']}"] if "error" in r else
+                                         check_thresholds(r, **thresholds))]
         rows.append({"rate_hz": rate, "holds": not fails, "fails": fails,
                      "bus_load_needed": bus_load_for_rate(rate, bitrate=bitrate, background_bits_per_s=bg)})
     holding = [r["rate_hz"] for r in rows if r["holds"]]

@@ -279,6 +279,13 @@ def test_sweep_picks_the_highest_rate_that_holds():
     assert 3600 < s["bus_limit_hz"] < 3704
 
 
+def test_a_rate_whose_case_crashed_does_not_hold_in_the_sweep():
+    results = [_result(rate=500), {"label": "x", "rate_hz": 1000, "error": "no result (exit 1): boom"}]
+    s = sweep_summary(results, {"max_miss_rate": 1e-3})
+    assert s["highest_sustainable_hz"] == 500
+    assert s["rates"][1]["fails"] == ["case failed: no result (exit 1): boom"]
+
+
 def test_build_cases_product_and_usage_errors(capsys):
     from hil.bench import add_bench_parser
     from hil.cli import _Parser
