@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 
-PERCENTILES = (50.0, 90.0, 99.0, 99.9)
 HIST_EDGES_US = (0.0, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1e3, 2e3, 5e3, 1e4, 1e5, math.inf)
 
 
@@ -30,17 +29,11 @@ def dist_us(values_s: Any) -> dict[str, Any]:
 
     NaNs are dropped. The histogram has bins :data:`HIST_EDGES_US` plus ``below`` (values < 0).
     """
+    from hil.telemetry import percentiles_us
+
     v = np.asarray(values_s, dtype=float)
-    v = v[np.isfinite(v)] * 1e6
-    out: dict[str, Any] = {"n": int(v.size)}
-    if v.size == 0:
-        out.update({k: math.nan for k in ("p50", "p90", "p99", "p99.9", "max")})
-    else:
-        q = np.percentile(v, PERCENTILES)
-        out.update({"p50": float(q[0]), "p90": float(q[1]), "p99": float(q[2]), "p99.9": float(q[3]),
-                    "max": float(v.max())})
-    out["hist"] = histogram_us(v)
-    return out
+    v = v[np.isfinite(v)]
+    return {"n": int(v.size), **percentiles_us(v), "hist": histogram_us(v * 1e6)}
 
 
 def histogram_us(v_us: np.ndarray) -> dict[str, Any]:
