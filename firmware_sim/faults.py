@@ -301,8 +301,12 @@ class FaultyIO:
         if self._held:
             due = [h for h in self._held if h[0] <= t]
             self._held = [h for h in self._held if h[0] > t]
+            off = bool(due) and bool(self._active("bus-off"))
             for _, arb, data in due:
-                self.io.send(arb, data)
+                if off:  # a delayed frame falling due while the rig is off the bus never reaches it
+                    self.injected["bus_off_lost_tx"] += 1
+                else:
+                    self.io.send(arb, data)
         for i in self._active("driver-fault"):
             if self.rig is not None and i not in self._fired:
                 self.rig.driver.fault()

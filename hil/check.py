@@ -23,8 +23,8 @@ import numpy as np
 from hil.bus import FrameIO, bus_from_args, filter_ids, id_filters, wall_offset
 from hil.loop import RealClock
 from hil.params import RigParams
-from hil.protocol import DriverStatus, EncoderSample, Heartbeat, MotorCommand, RollingCounter, default_codec
-from hil.rig_io import calibrate
+from hil.protocol import DriverStatus, EncoderSample, Heartbeat, RollingCounter, default_codec
+from hil.rig_io import RigInterface, calibrate
 
 RATE_TOLERANCE = 0.2  # a message's measured rate may differ from the DBC's by this share
 MIN_MOTION_M = 1e-3  # the motor test must move the cart at least this far [m]
@@ -144,11 +144,10 @@ def run_check(p: RigParams, args: argparse.Namespace) -> dict[str, Any]:
     bus = bus_from_args(args, can_filters=filters)
     io = FrameIO(bus, time_source=clock.now, bus_time_offset=wall_offset(clock.now), accept_ids=filter_ids(filters))
     lst = _Listener(p)
-    counter = [0]
+    commands = RigInterface(io, codec, p.encoders)  # the controller's own command writer (counter, range)
 
     def command(volts: float, enable: bool) -> None:
-        io.send(*codec.encode(MotorCommand(volts, enable, counter[0])))
-        counter[0] = (counter[0] + 1) % 16
+        commands.write(clock.now(), volts, enable)
 
     try:
         t0 = clock.now()
