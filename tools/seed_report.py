@@ -52,16 +52,15 @@ def seed_001() -> dict[str, float]:
     """Seed 001's numbers from its formulas (frictionless, as its printed A is) and python-control's lqr."""
     p = params.override(params.load("seed-001"), ["cartpole.b=0"])
     fm = model.force_model(p.cartpole)
-    cp = p.cartpole
-    jp = cp.J + cp.m * cp.l**2
+    am = model.acceleration_model(p.cartpole)  # the pendulum's equation alone: theta_dd = a theta + c x_dd
     K = design.make_design(p, kind="force").K_c.ravel()
     return {
         "A[theta_dd, theta] [1/s^2]": fm.A[1, 0],
         "A[x_dd, theta] [m/s^2/rad]": fm.A[3, 0],
         "B[theta_dd] [rad/s^2/N]": fm.B[1, 0],
         "B[x_dd] [m/s^2/N]": fm.B[3, 0],
-        "theta_dd - a theta = c x_dd: a [1/s^2]": cp.m * cp.g * cp.l / jp,
-        "theta_dd - a theta = c x_dd: c [rad/m]": -cp.m * cp.l / jp,
+        "theta_dd - a theta = c x_dd: a [1/s^2]": am.A[1, 0],
+        "theta_dd - a theta = c x_dd: c [rad/m]": am.B[1, 0],
         "K[theta]": K[0],
         "K[theta_dot]": K[1],
         "K[x]": K[2],
