@@ -55,7 +55,7 @@ def row(label: str) -> dict[str, Any]:
 
 
 def scenarios(expect: str | None = None) -> list[Any]:
-    """SCENARIOS as pytest params (ids are the labels); the stuck-encoder row's stop bound is a known bug."""
+    """SCENARIOS as pytest params (ids are the labels), those that must end ``expect`` (all when None)."""
     out = []
     for sc in SCENARIOS:
         if expect is not None and sc.expect != expect:
