@@ -45,7 +45,6 @@ REPO = Path(__file__).resolve().parents[1]
 # stop must come well inside that.
 STOP_WITHIN_S = 0.6
 ZERO_V_AFTER_STOP_S = P.driver.watchdog + 2 * PERIOD  # the watchdog, plus one tick to see it and one to act
-STUCK = "stuck encoder"
 
 @functools.cache
 def row(label: str) -> dict[str, Any]:
