@@ -152,10 +152,12 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             rig.poll(clock.now())
     finally:
         if logger is not None:
-            if tap is not None and cfg.lockstep:
-                while (m := tap.recv(0)) is not None:
+            # what the tap still holds: in lock-step everything since the last cycle, in real time what
+            # came after the notifier's last read (a safe-stop frame at the very end)
+            while tap is not None and (m := tap.recv(0)) is not None:
+                if cfg.lockstep:
                     m.timestamp = clock.now()
-                    logger.on_message_received(m)
+                logger.on_message_received(m)
             logger.stop()
         for b in (ctl_bus, rig_bus, tap, foreign):
             if b is not None:
