@@ -15,10 +15,10 @@ from collections.abc import Sequence
 
 from firmware_sim.rig import Rig, run_realtime
 from hil import params as params_mod
-from hil.bus import FrameIO, add_bus_arguments, bus_from_args, filter_ids, id_filters
-from hil.cli import _finite, _Parser, _positive, add_fault_arguments, faults_from_args, tuning_from_args
+from hil.transport.frame_io import FrameIO, add_bus_arguments, bus_from_args, filter_ids, id_filters
+from hil.cli.main import _finite, _Parser, _positive, add_fault_arguments, faults_from_args, tuning_from_args
 from hil.errors import HilError
-from hil.loop import RealClock, Tuning, TuningError, tuned
+from hil.timing import RealClock, Tuning, TuningError, tuned
 from hil.protocol import default_codec
 
 
@@ -77,7 +77,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     clock = RealClock()
     recorder = None
     if args.frame_log:
-        from hil.bench_frames import FrameRecorder
+        from hil.transport.records import FrameRecorder
 
         recorder = FrameRecorder()
     io = FrameIO(bus, time_source=clock.now, listener=recorder, accept_ids=filter_ids(rig_filters()))

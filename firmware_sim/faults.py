@@ -1,6 +1,6 @@
 """Fault injection between the rig's nodes and the bus, deterministic with a seed.
 
-A :class:`FaultyIO` wraps the rig's :class:`hil.bus.FrameIO` and behaves like one. Faults act on what the
+A :class:`FaultyIO` wraps the rig's :class:`hil.transport.frame_io.FrameIO` and behaves like one. Faults act on what the
 rig sends (encoder frames dropped, delayed, duplicated, reordered, corrupted, frozen or glitched), on the
 bus itself (the rig going away; a babbling node; a foreign node on the motor command ID; error frames),
 or on a node (a latched motor driver fault). Each fault has a start time and a duration [s] on the rig's

@@ -1,6 +1,6 @@
 """The CAN side of the rig's firmware nodes: which frames each sends and takes, and when.
 
-Each node works on a :class:`hil.bus.FrameIO` and the shared :class:`hil.protocol.Codec`; times are
+Each node works on a :class:`hil.transport.frame_io.FrameIO` and the shared :class:`hil.protocol.Codec`; times are
 seconds on the rig's clock, passed in. Every received frame is counted under exactly one key of
 ``stats``: ``ok``, ``ignored`` (a valid frame of another node), ``unknown_id``, ``bad_length``,
 ``bad_crc``, ``bad_value``, ``bad_counter_repeat``, ``bad_counter_late``, ``bad_counter_jump``, ``error_frame``,
@@ -16,7 +16,7 @@ import can
 
 from firmware_sim.driver import MotorDriver
 from firmware_sim.encoder import to_counts
-from hil.bus import FrameIO
+from hil.transport.frame_io import FrameIO
 from hil.params import Encoders
 from hil.protocol import Codec, DriverStatus, EncoderSample, Heartbeat, MotorCommand, NodeState, next_counter
 

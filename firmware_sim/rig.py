@@ -3,7 +3,7 @@
 ``tick(now)`` integrates the physics up to ``now`` under the voltage the driver applies, then lets each
 node send what is due; ``handle(frame, now)`` integrates up to the frame's arrival and hands it to the
 driver, so a command acts from the moment it arrives. ``run_realtime`` is the rig's own loop for a
-real bus; the lock-step orchestrator in :mod:`hil.sim` calls ``tick`` and ``poll`` directly.
+real bus; the lock-step orchestrator in :mod:`hil.app.sim` calls ``tick`` and ``poll`` directly.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from firmware_sim.driver import MotorDriver
 from firmware_sim.faults import Fault, FaultyIO
 from firmware_sim.nodes import DriverNode, EncoderNode
 from firmware_sim.plant import Plant
-from hil.bus import FrameIO
+from hil.transport.frame_io import FrameIO
 from hil.params import RigParams
 from hil.protocol import Codec, default_codec
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from hil import params
-from hil.design import make_design
+from hil.control.design import make_design
 
 
 @functools.cache

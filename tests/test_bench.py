@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.bench import build_cases, main, sweep_summary
-from hil.bench_load import (
+from hil.suites.bench.command import build_cases, main, sweep_summary
+from hil.suites.bench.load import (
     frame_bits,
     load_frame_rate,
     load_frames,
@@ -19,7 +19,7 @@ from hil.bench_load import (
     parse_cyclictest,
     worst_frame_bits,
 )
-from hil.bench_stats import (
+from hil.suites.bench.stats import (
     check_thresholds,
     dist_us,
     episodes,
@@ -28,7 +28,7 @@ from hil.bench_stats import (
     loop_stats,
     pair_first,
 )
-from hil.loop import SimClock, phase_lock, run_fixed_rate
+from hil.timing import SimClock, phase_lock, run_fixed_rate
 
 P = 1e-3
 
@@ -158,7 +158,7 @@ def test_slowed_real_loop_is_reported_as_missing_deadlines():
     """A real 1 kHz loop whose every 10th cycle sleeps 2 periods: the skipped deadlines are misses."""
     import time
 
-    from hil.loop import RealClock
+    from hil.timing import RealClock
 
     def cycle(k, t):
         if k % 10 == 5:
@@ -174,7 +174,7 @@ def test_slowed_real_loop_is_reported_as_missing_deadlines():
 
 def test_slowed_bench_case_reports_misses():
     """The whole bench, in-process, 0.3 s, with every 10th cycle sleeping 2 periods (no timing asserted)."""
-    from hil.bench_run import run_case
+    from hil.suites.bench.case import run_case
 
     r = run_case({"duration": 0.3, "cyclictest": False, "slow_every": 10, "slow_periods": 2.0})
     assert r["loop"]["cycles"] > 0
@@ -287,8 +287,8 @@ def test_a_rate_whose_case_crashed_does_not_hold_in_the_sweep():
 
 
 def test_build_cases_product_and_usage_errors(capsys):
-    from hil.bench import add_bench_parser
-    from hil.cli import _Parser
+    from hil.suites.bench.command import add_bench_parser
+    from hil.cli.main import _Parser
 
     parser = _Parser(prog="hil")
     add_bench_parser(parser.add_subparsers(dest="command", parser_class=_Parser))
@@ -307,8 +307,8 @@ def test_build_cases_product_and_usage_errors(capsys):
 @pytest.mark.parametrize("options", [[], ["--no-tuning"], ["--spin-us", "50", "--cpu", "1"], ["--fifo", "80"],
                                      ["--no-tuning", "--timer-slack-ns", "1"]])
 def test_bench_and_run_read_the_shared_tuning_options_alike(options):
-    from hil.bench import tuning_from_args as bench_tuning
-    from hil.cli import build_parser, tuning_from_args
+    from hil.suites.bench.command import tuning_from_args as bench_tuning
+    from hil.cli.main import build_parser, tuning_from_args
 
     parser = build_parser()
     run = tuning_from_args(parser.parse_args(["run", "-i", "virtual", "-c", "x", *options]))
@@ -326,8 +326,8 @@ def test_bench_and_run_read_the_shared_tuning_options_alike(options):
 
 
 def test_the_bench_adds_its_own_gc_and_prealloc_switches_to_them():
-    from hil.bench import tuning_from_args as bench_tuning
-    from hil.cli import build_parser
+    from hil.suites.bench.command import tuning_from_args as bench_tuning
+    from hil.cli.main import build_parser
 
     t = bench_tuning(build_parser().parse_args(["bench", "--no-tuning", "--gc-freeze"]))
     assert (t["gc_freeze"], t["prealloc"], t["spin"]) == (True, False, 0.0)

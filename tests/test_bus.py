@@ -10,11 +10,11 @@ import pytest
 
 from firmware_sim.rig import Rig, run_realtime
 from hil import params
-from hil.bus import FrameIO, id_filters, open_bus, parse_bus_kwargs
+from hil.transport.frame_io import FrameIO, id_filters, open_bus, parse_bus_kwargs
 from hil.errors import BusError
-from hil.loop import RealClock
+from hil.timing import RealClock
 from hil.protocol import default_codec
-from hil.rig_io import RigInterface
+from hil.node.rig_io import RigInterface
 
 
 def pair(**kw):

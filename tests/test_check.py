@@ -11,10 +11,10 @@ import pytest
 
 from firmware_sim.rig import Rig, run_realtime
 from hil import params
-from hil.bus import FrameIO, open_bus
-from hil.check import run_check
-from hil.cli import build_parser
-from hil.loop import RealClock
+from hil.transport.frame_io import FrameIO, open_bus
+from hil.app.check import run_check
+from hil.cli.main import build_parser
+from hil.timing import RealClock
 
 P = params.load("default")
 

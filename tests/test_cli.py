@@ -8,11 +8,11 @@ import sys
 
 import pytest
 
-from hil.cli import main as hil_main
+from hil.cli.main import main as hil_main
 
 
 def run_hil(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "hil.cli.main", *args], capture_output=True, text=True, timeout=120)
 
 
 def test_design_json_reproduces_the_seed_matrices(capsys):

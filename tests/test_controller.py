@@ -7,9 +7,9 @@ import math
 import pytest
 
 from hil import params
-from hil.controller import Controller, Mode, Supervision
+from hil.control.controller import Controller, Mode, Supervision
 from hil.protocol import DriverStatus, EncoderSample
-from hil.rig_io import Reading
+from hil.node.rig_io import Reading
 
 from .conftest import cached_design
 
@@ -139,7 +139,7 @@ def test_a_non_voltage_design_is_refused():
 
 
 def test_angle_wrapping_catches_a_pendulum_that_turned_over():
-    from hil.rig_io import wrap_angle
+    from hil.node.rig_io import wrap_angle
 
     assert wrap_angle(2 * math.pi + 0.1) == pytest.approx(0.1)
     assert wrap_angle(math.pi) == pytest.approx(-math.pi)  # [-pi, pi)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil import design, model, params
+from hil import params
+from hil.control import design, model
 from hil.errors import DesignError
 
 SEED001_PRINTED_K = [-82.4246, -10.7034, -10.0000, -11.8512]

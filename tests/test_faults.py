@@ -28,7 +28,7 @@ from firmware_sim.driver import MotorDriver
 from firmware_sim.faults import FAULTS, Fault, FaultyIO, load_faults, parse_fault
 from hil import params
 from hil.errors import ParamsError
-from hil.fault_table import FAULT_AT, SCENARIOS, Scenario, run_scenario
+from hil.suites.faults import FAULT_AT, SCENARIOS, Scenario, run_scenario
 from hil.protocol import EncoderSample, Heartbeat, MotorCommand, NodeState, default_codec
 
 from .conftest import cached_design
@@ -467,7 +467,7 @@ def _run_and_signal(argv: list[str], sig: signal.Signals, *, after: float = 2.0)
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_stop_signal_ends_hil_sim_with_exit_0_and_complete_files(tmp_path: Path, sig: signal.Signals):
     tel, trace = tmp_path / "t.csv", tmp_path / "t.log"
-    res = _run_and_signal(["hil.cli", "sim", "--duration", "30", "--json", "--telemetry", str(tel),
+    res = _run_and_signal(["hil.cli.main", "sim", "--duration", "30", "--json", "--telemetry", str(tel),
                            "--trace", str(trace)], sig)
     assert res.returncode == 0, res.stderr
     assert "Traceback" not in res.stderr

@@ -24,11 +24,11 @@ from firmware_sim.driver import MotorDriver
 from firmware_sim.faults import COMMON, FAULTS, FaultyIO, parse_fault
 from firmware_sim.nodes import DriverNode
 from hil import params
-from hil.bus import FrameIO, open_bus
+from hil.transport.frame_io import FrameIO, open_bus
 from hil.errors import ParamsError
 from hil.protocol import DROP_REASONS, EncoderSample, Heartbeat, MotorCommand, NodeState, default_codec
-from hil.rig_io import DROPPED, RigInterface
-from hil.sim import SimConfig, run_sim
+from hil.node.rig_io import DROPPED, RigInterface
+from hil.app.sim import SimConfig, run_sim
 
 from .conftest import cached_design
 
@@ -352,25 +352,25 @@ LONG = "p" * 300  # longer than a file name may be (NAME_MAX 255)
 
 
 @pytest.mark.parametrize("argv", [
-    ["hil.cli"],
-    ["hil.cli", "frobnicate"],
-    ["hil.cli", "sim", "--duration", "-1"],
-    ["hil.cli", "sim", "--duration", "nan"],
-    ["hil.cli", "sim", "--theta0", "abc"],
-    ["hil.cli", "sim", "--fault", "warp-drive"],
-    ["hil.cli", "sim", "--fault", "drop-encoder:rate=2"],
-    ["hil.cli", "sim", "--fault", "drop-encoder:rate"],
-    ["hil.cli", "sim", "--faults", "{bad_toml}"],
-    ["hil.cli", "sim", "--faults", "/nonexistent/s.toml"],
-    ["hil.cli", "sim", "--params", "/nonexistent/p.toml"],
-    ["hil.cli", "sim", "--params", "{bad_toml}"],
-    ["hil.cli", "sim", "--params", "{binary}"],
-    ["hil.cli", "sim", "--set", "cartpole.M=-1"],
-    ["hil.cli", "sim", "--set", "nonsense"],
-    ["hil.cli", "sim", "--set", "cartpole.q=[1,2"],
-    ["hil.cli", "design", "--q", "1,2,3"],
-    ["hil.cli", "faults", "--seed", "x"],
-    pytest.param(["hil.cli", "sim", "--params", LONG], id="hil-params-name-too-long"),
+    ["hil.cli.main"],
+    ["hil.cli.main", "frobnicate"],
+    ["hil.cli.main", "sim", "--duration", "-1"],
+    ["hil.cli.main", "sim", "--duration", "nan"],
+    ["hil.cli.main", "sim", "--theta0", "abc"],
+    ["hil.cli.main", "sim", "--fault", "warp-drive"],
+    ["hil.cli.main", "sim", "--fault", "drop-encoder:rate=2"],
+    ["hil.cli.main", "sim", "--fault", "drop-encoder:rate"],
+    ["hil.cli.main", "sim", "--faults", "{bad_toml}"],
+    ["hil.cli.main", "sim", "--faults", "/nonexistent/s.toml"],
+    ["hil.cli.main", "sim", "--params", "/nonexistent/p.toml"],
+    ["hil.cli.main", "sim", "--params", "{bad_toml}"],
+    ["hil.cli.main", "sim", "--params", "{binary}"],
+    ["hil.cli.main", "sim", "--set", "cartpole.M=-1"],
+    ["hil.cli.main", "sim", "--set", "nonsense"],
+    ["hil.cli.main", "sim", "--set", "cartpole.q=[1,2"],
+    ["hil.cli.main", "design", "--q", "1,2,3"],
+    ["hil.cli.main", "faults", "--seed", "x"],
+    pytest.param(["hil.cli.main", "sim", "--params", LONG], id="hil-params-name-too-long"),
     ["firmware_sim.cli", "-i", "virtual", "-c", "x", "--fault", "warp-drive"],
     ["firmware_sim.cli", "-i", "virtual", "-c", "x", "--faults", "{bad_toml}"],
     ["firmware_sim.cli", "-i", "virtual", "-c", "x", "--params", "nosuch"],
@@ -380,7 +380,7 @@ LONG = "p" * 300  # longer than a file name may be (NAME_MAX 255)
     ["firmware_sim.cli", "-i", "no-such-interface", "-c", "x"],
     ["firmware_sim.cli", "-i", "virtual", "-c", "x", "--cpu", "a"],
     ["firmware_sim.cli", "-i", "virtual", "-c", "x", "--fifo", "0"],
-    ["hil.bench", "--fifo", "0"],
+    ["hil.suites.bench.command", "--fifo", "0"],
     pytest.param(["firmware_sim.cli", "-i", "virtual", "-c", "x", "--params", LONG],
                  id="firmware-sim-params-name-too-long"),
 ])

@@ -8,7 +8,7 @@ import os
 
 import pytest
 
-from hil.loop import (
+from hil.timing import (
     LoopTiming,
     RealClock,
     SimClock,

@@ -14,7 +14,8 @@ import pytest
 import sympy as sp
 
 from firmware_sim.plant import accelerations, back_emf, coefficients, motor_force
-from hil import model, params
+from hil import params
+from hil.control import model
 
 # numbers printed in seed 001 (frictionless force-input model, M=1.42, m=0.12, l=0.188, J=0.0014, g=9.8)
 SEED001_A21, SEED001_A41 = 41.6300, -0.6099

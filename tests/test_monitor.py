@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from hil.monitor import InnovationMonitor
+from hil.control.monitor import InnovationMonitor
 
 THETA_COUNT = 2 * math.pi / 4096  # rad per count
 X_COUNT = 2e-5  # m per count

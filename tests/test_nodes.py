@@ -10,9 +10,9 @@ import pytest
 from firmware_sim.driver import MotorDriver
 from firmware_sim.nodes import DriverNode, EncoderNode, Periodic
 from hil import params
-from hil.bus import FrameIO, open_bus
+from hil.transport.frame_io import FrameIO, open_bus
 from hil.protocol import EncoderSample, MotorCommand, default_codec
-from hil.rig_io import RigInterface
+from hil.node.rig_io import RigInterface
 
 codec = default_codec()
 

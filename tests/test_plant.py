@@ -11,7 +11,7 @@ from firmware_sim.encoder import to_counts, wrap_signed
 from firmware_sim.plant import Plant
 from hil import params
 from hil.protocol import EncoderSample
-from hil.rig_io import calibrate
+from hil.node.rig_io import calibrate
 
 
 def frictionless_free_cart() -> params.RigParams:

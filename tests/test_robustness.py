@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from hil import params
-from hil.robustness import AXES, find_edge, markdown, scaled_rig
+from hil.suites.robustness import AXES, find_edge, markdown, scaled_rig
 
 P = params.load("default")
 

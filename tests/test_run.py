@@ -10,10 +10,10 @@ import pytest
 
 from firmware_sim.rig import Rig, run_realtime
 from hil import params
-from hil.bus import FrameIO, open_bus
-from hil.cli import build_parser
-from hil.loop import RealClock
-from hil.run import run_controller
+from hil.transport.frame_io import FrameIO, open_bus
+from hil.cli.main import build_parser
+from hil.timing import RealClock
+from hil.app.run import run_controller
 
 from .conftest import cached_design
 

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from hil import params
-from hil.controller import Mode
+from hil.control.controller import Mode
 from hil.protocol import EncoderSample, MotorCommand, default_codec
-from hil.sim import SimConfig, run_sim
+from hil.app.sim import SimConfig, run_sim
 
 from .conftest import cached_design
 
@@ -124,7 +124,7 @@ def test_real_time_run_keeps_the_loop_going_and_reports_its_deadline_misses():
 
 @pytest.mark.realtime
 def test_the_rig_thread_gets_the_gil_handed_over_quickly_and_the_interval_is_restored():
-    from hil.sim import RIG_THREAD_SWITCH_INTERVAL_S
+    from hil.app.sim import RIG_THREAD_SWITCH_INTERVAL_S
 
     before = sys.getswitchinterval()
     seen: list[float] = []

@@ -3,10 +3,10 @@
 
     python3 tools/gil_switch_ab.py [--pairs 5] [--duration 10] [--intervals-us 5000,200] [--rate 1000]
 
-Runs ``hil.sim.run_sim`` in real time, the intervals interleaved (one run of each per pair, so both see the
+Runs ``hil.app.sim.run_sim`` in real time, the intervals interleaved (one run of each per pair, so both see the
 same hour of this shared machine), and prints JSON: per interval, how many runs ended balanced, their
 deadline misses and host stalls, and each run's stop reason. The interval under test is the run's
-``SimConfig.switch_interval`` (default ``hil.sim.RIG_THREAD_SWITCH_INTERVAL_S``); 5000 us is CPython's.
+``SimConfig.switch_interval`` (default ``hil.app.sim.RIG_THREAD_SWITCH_INTERVAL_S``); 5000 us is CPython's.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import hil.sim as sim
+import hil.app.sim as sim
 from hil import params
-from hil.design import make_design
+from hil.control.design import make_design
 
 
 def main(argv: list[str] | None = None) -> int:

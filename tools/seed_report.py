@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hil import design, model, params
+from hil import params
+from hil.control import design, model
 
 # (what, printed in the note, how the code computes it)
 PRINTED_000 = {  # as printed, digits kept

@@ -99,7 +99,7 @@ def console_script(name: str) -> list[str]:
     found = shutil.which(name)
     if found:
         return [found]
-    module = {"hil": "hil.cli", "firmware-sim": "firmware_sim.cli"}[name]
+    module = {"hil": "hil.cli.main", "firmware-sim": "firmware_sim.cli"}[name]
     return [sys.executable, "-m", module]
 
 

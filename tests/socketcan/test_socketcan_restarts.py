@@ -26,7 +26,7 @@ from socketcan_harness import (
 
 from hil import params as params_mod
 from hil.protocol import NodeState
-from hil.rig_io import calibrate
+from hil.node.rig_io import calibrate
 
 pytestmark = pytest.mark.socketcan
 IN_VM = os.environ.get("PENDULUM_HIL_IN_VM") == "1"

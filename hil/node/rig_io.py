@@ -14,7 +14,7 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
-from hil.bus import FrameIO, describe_error_frame
+from hil.transport.frame_io import FrameIO, describe_error_frame
 from hil.params import Encoders
 from hil.protocol import (
     DROP_REASONS,

@@ -29,7 +29,7 @@ def dist_us(values_s: Any) -> dict[str, Any]:
 
     NaNs are dropped. The histogram has bins :data:`HIST_EDGES_US` plus ``below`` (values < 0).
     """
-    from hil.telemetry import percentiles_us
+    from hil.node.telemetry import percentiles_us
 
     v = np.asarray(values_s, dtype=float)
     v = v[np.isfinite(v)]

@@ -1,6 +1,6 @@
 """Robustness of the control itself: how much frame loss, delay and model mismatch the balance takes.
 
-Every point is one lock-step run (:func:`hil.sim.run_sim`, 1 kHz, deterministic): the catch from
+Every point is one lock-step run (:func:`hil.app.sim.run_sim`, 1 kHz, deterministic): the catch from
 ``theta0`` = 0.2 rad and ``duration`` seconds of balancing, with the design computed once for the
 nominal parameters. A point *holds* when the run's summary says ``balanced`` (still balancing at the
 end, |theta| inside the 0.5 deg settle band, no end-stop impact).
@@ -22,7 +22,7 @@ failing value, then bisect between it and the last holding one down to the axis'
 not looked for. For the loss axis one seed gives nested drop sets (each encoder frame draws one
 number, dropped when below the rate), so a higher rate loses a superset of the frames.
 
-``python3 -m hil.robustness [--json]`` prints the table of docs/faults.md.
+``python3 -m hil.suites.robustness [--json]`` prints the table of docs/faults.md.
 """
 
 from __future__ import annotations
@@ -38,10 +38,10 @@ from typing import Any
 
 from firmware_sim.faults import parse_fault
 from hil import params as params_mod
-from hil.design import Design, make_design
+from hil.control.design import Design, make_design
 from hil.errors import HilError
 from hil.params import RigParams
-from hil.sim import SimConfig, run_sim
+from hil.app.sim import SimConfig, run_sim
 
 DURATION = 5.0  # s per run: the catch settles within 3 s, then at least 2 s of balance
 SEED = 1
@@ -285,13 +285,13 @@ def markdown(result: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python3 -m hil.robustness [--json] [--params P] [--seed N] [--duration S]``.
+    """``python3 -m hil.suites.robustness [--json] [--params P] [--seed N] [--duration S]``.
 
     Exit 0 when every required point holds, 1 when one does not, 2 on a usage or parameter error.
     """
-    from hil.cli import _Parser, _positive
+    from hil.cli.main import _Parser, _positive
 
-    ap = _Parser(prog="python3 -m hil.robustness",
+    ap = _Parser(prog="python3 -m hil.suites.robustness",
                  description="Sweep encoder loss, delay and model mismatch to where the balance breaks.")
     ap.add_argument("--params", default="default", metavar="PRESET|FILE", help="nominal rig parameters")
     ap.add_argument("--seed", type=int, default=SEED, help="random seed of the faults (default 1)")
@@ -302,7 +302,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         p = params_mod.load(args.params)
         result = sweep_all(p, duration=args.duration, seed=args.seed)
     except HilError as err:
-        print(f"hil.robustness: error: {err}", file=sys.stderr)
+        print(f"hil.suites.robustness: error: {err}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps(result, indent=2, default=str))

@@ -317,7 +317,7 @@ def tuned(t: Tuning) -> Iterator[Tuning]:
 
 def phase_lock(source: Callable[[], float | None], period: float, lead: float, *, gain: float = 0.5,
                max_step: float = 10e-6) -> Callable[[int, float], float]:
-    """A ``phase`` hook for :func:`hil.loop.run_fixed_rate`: keep each deadline ``lead`` [s] after a frame.
+    """A ``phase`` hook for :func:`hil.timing.run_fixed_rate`: keep each deadline ``lead`` [s] after a frame.
 
     ``source()`` gives the arrival time [s] of the newest encoder frame (None before the first). The
     error, wrapped into a half period either way, is corrected by ``gain`` per cycle, at most

@@ -1,12 +1,12 @@
 """``hil bench``: the latency/jitter suite. Runs the real controller loop against the rig and measures it.
 
-Each case (setup × scenario × tuning × rate) runs in a fresh child process (:mod:`hil.bench_run`) with
-cyclictest beside it at the same interval; the figures are made by :mod:`hil.bench_report` from
-:mod:`hil.bench_stats`. Exit codes: 0 all cases met the thresholds, 1 one did not (or a case failed to
+Each case (setup × scenario × tuning × rate) runs in a fresh child process (:mod:`hil.suites.bench.case`) with
+cyclictest beside it at the same interval; the figures are made by :mod:`hil.suites.bench.report` from
+:mod:`hil.suites.bench.stats`. Exit codes: 0 all cases met the thresholds, 1 one did not (or a case failed to
 run), 2 usage errors (including a tuning option the OS does not permit).
 
 ``add_bench_parser(subparsers)`` registers the subcommand on ``hil``'s parser; ``cmd_bench(args)`` runs it;
-``main(argv)`` runs it on its own (``python -m hil.bench ...``).
+``main(argv)`` runs it on its own (``python -m hil.suites.bench.command ...``).
 """
 
 from __future__ import annotations
@@ -20,14 +20,14 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from hil.bench_stats import check_thresholds
-from hil.loop import BEST_TUNING, Tuning
+from hil.suites.bench.stats import check_thresholds
+from hil.timing import BEST_TUNING, Tuning
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 SCENARIOS = ("idle", "cpu", "bus", "cpu+bus")
 SETUPS = ("inproc", "twoproc")
 
-# The default is hil run's (hil.loop.BEST_TUNING, docs/timing.md); --no-tuning starts from every option off.
+# The default is hil run's (hil.timing.BEST_TUNING, docs/timing.md); --no-tuning starts from every option off.
 DEFAULT_TUNING: dict[str, Any] = BEST_TUNING.as_dict()
 NO_TUNING: dict[str, Any] = Tuning().as_dict()
 
@@ -53,9 +53,9 @@ def _choices(allowed: Sequence[str]) -> Any:
 
 
 def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``bench`` on ``hil``'s subparsers (created with ``parser_class=hil.cli._Parser``)."""
-    from hil.bus import add_bus_arguments
-    from hil.cli import _add_params_args, _positive, add_tuning_arguments
+    """Register ``bench`` on ``hil``'s subparsers (created with ``parser_class=hil.cli.main._Parser``)."""
+    from hil.transport.frame_io import add_bus_arguments
+    from hil.cli.main import _add_params_args, _positive, add_tuning_arguments
 
     b = subparsers.add_parser("bench", help="latency/jitter suite: the real loop against the rig, with the OS floor",
                               description=__doc__.split("\n\n")[0])
@@ -95,7 +95,7 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def tuning_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The tuning dict a bench case carries: ``hil run``'s reading of the same options, as a dict."""
-    from hil.cli import tuning_from_args as run_tuning
+    from hil.cli.main import tuning_from_args as run_tuning
 
     return run_tuning(args).as_dict()
 
@@ -119,8 +119,8 @@ def tuning_variants(best: dict[str, Any], *, fifo: int = 80, cpu: int | None = N
 
 def build_cases(args: argparse.Namespace) -> list[dict[str, Any]]:
     """Every case the options ask for, in run order."""
-    from hil.bench_report import tuning_label
-    from hil.bench_run import default_case
+    from hil.suites.bench.report import tuning_label
+    from hil.suites.bench.case import default_case
 
     base = default_case()
     base.update({
@@ -144,9 +144,9 @@ def build_cases(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 
 def _case_command(case: dict[str, Any]) -> list[str]:
-    cmd = [sys.executable, "-m", "hil.bench_run", json.dumps(case)]
+    cmd = [sys.executable, "-m", "hil.suites.bench.case", json.dumps(case)]
     if case["setup"] == "twoproc" and (case["interface"] or "udp_multicast") == "udp_multicast":
-        from hil.bench_run import _isolated_netns
+        from hil.suites.bench.case import _isolated_netns
 
         if not _isolated_netns()[0]:
             unshare = shutil.which("unshare")
@@ -189,7 +189,7 @@ def run_case_child(case: dict[str, Any], timeout_pad: float = 60.0) -> dict[str,
 def sweep_summary(results: list[dict[str, Any]], thresholds: dict[str, float | None], *,
                   bitrate: float = 1e6) -> dict[str, Any]:
     """Per rate: whether every case holds ``thresholds``, the bus load the rate needs; the highest rate that holds."""
-    from hil.bench_load import background_bits_per_s, bus_load_for_rate, max_rate_for_bus
+    from hil.suites.bench.load import background_bits_per_s, bus_load_for_rate, max_rate_for_bus
     from hil.protocol import default_codec
 
     bg = background_bits_per_s(default_codec())
@@ -210,7 +210,7 @@ def sweep_summary(results: list[dict[str, Any]], thresholds: dict[str, float | N
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """``hil bench``: run the cases, report, and apply the thresholds."""
-    from hil.bench_report import plot, requirement_checks, table
+    from hil.suites.bench.report import plot, requirement_checks, table
 
     if args.cycles is not None and args.cycles < 10:
         print("hil bench: error: --cycles must be at least 10", file=sys.stderr)
@@ -271,8 +271,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m hil.bench ...``: ``hil bench ...`` (the same parser, errors and exit codes)."""
-    from hil.cli import main as hil_main
+    """``python -m hil.suites.bench.command ...``: ``hil bench ...`` (the same parser, errors and exit codes)."""
+    from hil.cli.main import main as hil_main
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] != "bench":

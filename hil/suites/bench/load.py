@@ -4,7 +4,7 @@
   processes of our own (also pinned). Started and stopped by PID.
 - Bus load: a sender of 8-byte frames on two foreign IDs, one of higher priority than every frame of
   ours (0x050) and one of lower (0x500), at a chosen share of the bitrate (exact stuffed frame lengths).
-  In a thread (in-process) or as ``python -m hil.bench_load`` (two-process).
+  In a thread (in-process) or as ``python -m hil.suites.bench.load`` (two-process).
 - cyclictest (Debian ``rt-tests``) at the loop's interval, every sample kept (``-v``).
 - Bus arithmetic: the exact bit length of a classic CAN frame, with stuffing, and the load a loop rate needs.
 """
@@ -152,8 +152,8 @@ def bus_load_thread(bus: Any, percent: float, *, bitrate: float = 1e6) -> tuple[
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m hil.bench_load``: the bus load sender as a process of its own (two-process runs)."""
-    from hil.bus import add_bus_arguments, bus_from_args
+    """``python -m hil.suites.bench.load``: the bus load sender as a process of its own (two-process runs)."""
+    from hil.transport.frame_io import add_bus_arguments, bus_from_args
 
     ap = argparse.ArgumentParser(prog="hil-bench-load", description="background CAN load sender")
     add_bus_arguments(ap)

@@ -10,16 +10,16 @@ from typing import Any
 
 import can
 
-from hil.bus import FrameIO, bus_from_args, filter_ids, id_filters, wall_offset
-from hil.cli import tuning_from_args
-from hil.control_node import ControlNode
-from hil.controller import Controller, Mode, Supervision
-from hil.design import Design
-from hil.loop import LoopTiming, Tuning, phase_lock, run_fixed_rate, tuned
+from hil.transport.frame_io import FrameIO, bus_from_args, filter_ids, id_filters, wall_offset
+from hil.cli.main import tuning_from_args
+from hil.node.control_node import ControlNode
+from hil.control.controller import Controller, Mode, Supervision
+from hil.control.design import Design
+from hil.timing import LoopTiming, Tuning, phase_lock, run_fixed_rate, tuned
 from hil.params import RigParams
 from hil.protocol import default_codec
-from hil.rig_io import RigInterface
-from hil.telemetry import percentiles_us
+from hil.node.rig_io import RigInterface
+from hil.node.telemetry import percentiles_us
 
 SETTLE_BAND = math.radians(0.5)
 

@@ -76,7 +76,7 @@ def _add_design_args(p: argparse.ArgumentParser, *, frozen: bool = False) -> Non
 
 
 def add_tuning_arguments(p: argparse.ArgumentParser) -> Any:
-    """Loop tuning options; the default is the best measured tuning (hil.loop.BEST_TUNING, docs/timing.md).
+    """Loop tuning options; the default is the best measured tuning (hil.timing.BEST_TUNING, docs/timing.md).
 
     Returns the argument group, for commands that add options of their own to it (``hil bench``).
     """
@@ -93,13 +93,13 @@ def add_tuning_arguments(p: argparse.ArgumentParser) -> Any:
 
 
 def tuning_from_args(args: argparse.Namespace, base: Any = None) -> Any:
-    """The :class:`hil.loop.Tuning` of :func:`add_tuning_arguments` options (and ``--[no-]gc-freeze`` and
+    """The :class:`hil.timing.Tuning` of :func:`add_tuning_arguments` options (and ``--[no-]gc-freeze`` and
     ``--[no-]prealloc`` where a command adds them), applied to ``base`` (default: ``BEST_TUNING``, or
     none with ``--no-tuning``). Options a command does not have are left as ``base`` has them;
     :class:`HilError` for a bad value."""
     import dataclasses
 
-    from hil.loop import BEST_TUNING, Tuning
+    from hil.timing import BEST_TUNING, Tuning
 
     t = base if base is not None else Tuning() if args.no_tuning else BEST_TUNING
     changes: dict[str, Any] = {}
@@ -143,7 +143,7 @@ def faults_from_args(args: argparse.Namespace) -> list:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``hil`` argument parser."""
-    from hil.bus import add_bus_arguments
+    from hil.transport.frame_io import add_bus_arguments
 
     parser = _Parser(prog="hil", description="Inverted-pendulum HIL controller: design, simulate, run on CAN.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -192,8 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
     fa.add_argument("--seed", type=int, default=1, help="random seed of the faults")
     fa.add_argument("--json", action="store_true", help="machine-readable rows")
 
-    from hil.bench import add_bench_parser
-    from hil.check import add_check_parser
+    from hil.suites.bench.command import add_bench_parser
+    from hil.app.check import add_check_parser
 
     add_bench_parser(sub)
     add_check_parser(sub)
@@ -210,7 +210,7 @@ def _load_params(args: argparse.Namespace) -> params_mod.RigParams:
 
 
 def _make_design(args: argparse.Namespace, p: params_mod.RigParams, kind: str | None = None) -> Any:
-    from hil.design import design_from_report, make_design
+    from hil.control.design import design_from_report, make_design
 
     if getattr(args, "design", None):
         try:
@@ -232,8 +232,8 @@ def _fmt_matrix(m: Any, indent: str = "    ") -> str:
 
 def cmd_design(args: argparse.Namespace) -> int:
     """``hil design``."""
-    from hil.design import design_report
-    from hil.model import tf_coefficients, transfer_functions
+    from hil.control.design import design_report
+    from hil.control.model import tf_coefficients, transfer_functions
 
     p = _load_params(args)
     d = _make_design(args, p)
@@ -288,7 +288,7 @@ def _print_summary(summary: dict[str, Any], as_json: bool) -> None:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     """``hil sim``."""
-    from hil.sim import SimConfig, run_sim
+    from hil.app.sim import SimConfig, run_sim
 
     p = _load_params(args)
     d = _make_design(args, p, "voltage")
@@ -304,7 +304,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.telemetry:
         result.node.telemetry.write_csv(args.telemetry)
     if args.plot:
-        from hil.plot import plot_run
+        from hil.app.plot import plot_run
 
         plot_run(result.node.telemetry.array(), args.plot, title=f"hil sim: {p.name}, {rate:g} Hz")
     _print_summary(result.summary, args.json)
@@ -315,7 +315,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """``hil run``."""
-    from hil.run import run_controller
+    from hil.app.run import run_controller
 
     p = _load_params(args)
     d = _make_design(args, p, "voltage")
@@ -327,7 +327,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.telemetry:
         node.telemetry.write_csv(args.telemetry)
     if args.plot:
-        from hil.plot import plot_run
+        from hil.app.plot import plot_run
 
         plot_run(node.telemetry.array(), args.plot, title=f"hil run: {p.name}")
     _print_summary(summary, args.json)
@@ -338,8 +338,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     """``hil plot``."""
-    from hil.plot import plot_run
-    from hil.telemetry import read_csv
+    from hil.app.plot import plot_run
+    from hil.node.telemetry import read_csv
 
     try:
         data = read_csv(args.telemetry)
@@ -351,8 +351,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 def cmd_faults(args: argparse.Namespace) -> int:
     """``hil faults``: exit 0 when every scenario ended as a safe rig must, 1 otherwise."""
-    from hil.design import make_design
-    from hil.fault_table import markdown, run_all
+    from hil.control.design import make_design
+    from hil.suites.faults import markdown, run_all
 
     p = _load_params(args)
     rows = run_all(p, make_design(p, kind="voltage"), seed=args.seed)
@@ -361,15 +361,15 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    """``hil bench`` (see :mod:`hil.bench`)."""
-    from hil.bench import cmd_bench as run_bench
+    """``hil bench`` (see :mod:`hil.suites.bench.command`)."""
+    from hil.suites.bench.command import cmd_bench as run_bench
 
     return run_bench(args)
 
 
 def cmd_check(args: argparse.Namespace) -> int:
     """``hil check``: exit 0 when the rig looks right, 1 when it does not."""
-    from hil.check import format_report, run_check
+    from hil.app.check import format_report, run_check
 
     report = run_check(_load_params(args), args)
     print(json.dumps(report, indent=2, default=str) if args.json else format_report(report))

@@ -20,11 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from hil.bus import FrameIO, bus_from_args, filter_ids, id_filters, wall_offset
-from hil.loop import RealClock
+from hil.transport.frame_io import FrameIO, bus_from_args, filter_ids, id_filters, wall_offset
+from hil.timing import RealClock
 from hil.params import RigParams
 from hil.protocol import DriverStatus, EncoderSample, Heartbeat, RollingCounter, default_codec
-from hil.rig_io import RigInterface, calibrate
+from hil.node.rig_io import RigInterface, calibrate
 
 RATE_TOLERANCE = 0.2  # a message's measured rate may differ from the DBC's by this share
 MIN_MOTION_M = 1e-3  # the motor test must move the cart at least this far [m]
@@ -32,8 +32,8 @@ MIN_MOTION_M = 1e-3  # the motor test must move the cart at least this far [m]
 
 def add_check_parser(sub: Any) -> argparse.ArgumentParser:
     """Register ``check`` on ``hil``'s subparsers."""
-    from hil.bus import add_bus_arguments
-    from hil.cli import _add_params_args, _positive
+    from hil.transport.frame_io import add_bus_arguments
+    from hil.cli.main import _add_params_args, _positive
 
     c = sub.add_parser("check", help="bring-up check of a rig: frames, rates, encoders, driver; --motor-test")
     _add_params_args(c)

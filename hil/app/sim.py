@@ -6,7 +6,7 @@ Both sides go through the same codec, nodes and hardware interface as on a real 
   event due up to the deadline (encoder samples, status, heartbeats), then the controller cycles, then
   the rig takes the command. Deterministic and as fast as the CPU allows.
 - real time: the rig runs its own loop in a thread (:func:`firmware_sim.rig.run_realtime`) and the
-  controller runs :func:`hil.loop.run_fixed_rate` on a :class:`RealClock` in the calling thread.
+  controller runs :func:`hil.timing.run_fixed_rate` on a :class:`RealClock` in the calling thread.
 """
 
 from __future__ import annotations
@@ -27,15 +27,15 @@ import numpy as np
 
 from firmware_sim.faults import Fault
 from firmware_sim.rig import Rig, run_realtime
-from hil.bus import FrameIO, open_bus, wall_offset
-from hil.control_node import ControlNode
-from hil.controller import Controller, Mode, Supervision
-from hil.design import Design
-from hil.loop import LoopTiming, RealClock, SimClock, Tuning, run_fixed_rate, tuned
+from hil.transport.frame_io import FrameIO, open_bus, wall_offset
+from hil.node.control_node import ControlNode
+from hil.control.controller import Controller, Mode, Supervision
+from hil.control.design import Design
+from hil.timing import LoopTiming, RealClock, SimClock, Tuning, run_fixed_rate, tuned
 from hil.params import RigParams
 from hil.protocol import default_codec
-from hil.rig_io import DROPPED, RigInterface, wrap_angle
-from hil.telemetry import percentiles_us, settle_time
+from hil.node.rig_io import DROPPED, RigInterface, wrap_angle
+from hil.node.telemetry import percentiles_us, settle_time
 
 SETTLE_BAND = math.radians(0.5)
 

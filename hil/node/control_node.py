@@ -9,10 +9,10 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from hil.controller import Controller, Mode
+from hil.control.controller import Controller, Mode
 from hil.protocol import Heartbeat, NodeState
-from hil.rig_io import RigInterface
-from hil.telemetry import Telemetry
+from hil.node.rig_io import RigInterface
+from hil.node.telemetry import Telemetry
 
 _NODE_STATE = {Mode.IDLE: NodeState.IDLE, Mode.ARMED: NodeState.ARMED, Mode.BALANCING: NodeState.ACTIVE,
                Mode.STOPPED: NodeState.STOPPED, Mode.FAULT: NodeState.FAULT}

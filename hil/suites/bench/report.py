@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.bench_stats import dist_us, frame_loss, in_windows, latency_samples_stats, loop_stats, pair_first
+from hil.suites.bench.stats import dist_us, frame_loss, in_windows, latency_samples_stats, loop_stats, pair_first
 
 
 def _select(records: list[tuple], *, rx: int, frame_id: int, field: str, backend: bool = False) -> tuple[np.ndarray,

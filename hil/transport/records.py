@@ -1,4 +1,4 @@
-"""Frame records for ``hil bench``: a :class:`hil.bus.FrameIO` listener that keeps every frame's times,
+"""Frame records for ``hil bench``: a :class:`hil.transport.frame_io.FrameIO` listener that keeps every frame's times,
 and a bus adapter that keeps the backend's own receive timestamp.
 
 Records are ``(t, rx, id, data, t_backend)``: ``t`` on the loop's clock (the FrameIO stamp: the send

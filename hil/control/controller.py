@@ -21,11 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.design import Design
-from hil.estimator import StateEstimator
-from hil.monitor import InnovationMonitor, SampleGate
+from hil.control.design import Design
+from hil.control.estimator import StateEstimator
+from hil.control.monitor import InnovationMonitor, SampleGate
 from hil.params import RigParams
-from hil.rig_io import Reading
+from hil.node.rig_io import Reading
 
 
 class Mode(enum.IntEnum):

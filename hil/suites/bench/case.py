@@ -1,8 +1,8 @@
 """One ``hil bench`` case: the real controller loop against the rig, with its loads and cyclictest beside it.
 
 A case is a plain dict (see :func:`default_case`); :func:`run_case` runs it in this process and returns
-its measured figures (:func:`hil.bench_report.case_figures`). ``hil bench`` runs every case in a fresh
-child process (``python -m hil.bench_run CASE_JSON``), so process-wide settings (gc, scheduler, the
+its measured figures (:func:`hil.suites.bench.report.case_figures`). ``hil bench`` runs every case in a fresh
+child process (``python -m hil.suites.bench.case CASE_JSON``), so process-wide settings (gc, scheduler, the
 OpenBLAS variable) never leak from one case into the next, and two-process cases run inside a private
 network namespace.
 
@@ -11,7 +11,7 @@ network namespace.
 - ``twoproc``: the rig is ``firmware-sim`` in its own process on ``-i/-c`` (default: udp_multicast on
   239.74.163.2, only inside a private network namespace that holds nothing but ``lo``).
 
-The controller is :class:`hil.control_node.ControlNode` on :func:`hil.loop.run_fixed_rate`; its deadlines
+The controller is :class:`hil.node.control_node.ControlNode` on :func:`hil.timing.run_fixed_rate`; its deadlines
 are phase-locked to the encoder frames (``lead_us`` after their arrival) so that it uses each sample
 right after it arrives, as a sensor-synchronised rig would.
 """
@@ -29,7 +29,7 @@ import uuid
 from collections.abc import Callable
 from typing import Any
 
-from hil.loop import Tuning, phase_lock
+from hil.timing import Tuning, phase_lock
 
 DEFAULT_CHANNEL = "239.74.163.2"
 
@@ -71,7 +71,7 @@ def setup_netns_loopback() -> None:
 
 
 def _tuning(case: dict[str, Any]) -> Any:
-    from hil.loop import Tuning
+    from hil.timing import Tuning
 
     t = dict(case["tuning"])
     t["cpus"] = tuple(t["cpus"]) if t.get("cpus") is not None else None
@@ -80,7 +80,7 @@ def _tuning(case: dict[str, Any]) -> Any:
 
 def _make_parts(case: dict[str, Any]) -> tuple[Any, Any]:
     from hil import params as params_mod
-    from hil.design import make_design
+    from hil.control.design import make_design
 
     p = params_mod.load(case["params"])
     overrides = [*case["overrides"], f"encoders.rate={case['rate']}"]
@@ -96,7 +96,7 @@ def _other_cpus(loop_cpus: tuple[int, ...] | None) -> list[int]:
 
 def run_case(case: dict[str, Any]) -> dict[str, Any]:
     """Run one case in this process (two-process: this process is the controller); its figures."""
-    from hil.bench_load import (
+    from hil.suites.bench.load import (
         bus_load_thread,
         parse_cyclictest,
         start_cpu_load,
@@ -104,7 +104,7 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
         stop_cpu_load,
         stop_cyclictest,
     )
-    from hil.bench_report import case_figures
+    from hil.suites.bench.report import case_figures
 
     c = {**default_case(), **case}
     tuning = _tuning(c)
@@ -144,15 +144,15 @@ def _run_inproc(c: dict[str, Any], tuning: Any, period: float, duration: float, 
                 start_cyc: Callable[[], Any], bus_load_thread: Callable[..., Any]) -> dict[str, Any]:
     from firmware_sim.cli import rig_filters
     from firmware_sim.rig import Rig
-    from hil.bench_frames import FrameRecorder, StampingBus, realtime_offset
-    from hil.bus import FrameIO, open_bus
-    from hil.control_node import ControlNode
-    from hil.controller import Controller, Supervision
-    from hil.loop import run_fixed_rate, tuned
+    from hil.transport.records import FrameRecorder, StampingBus, realtime_offset
+    from hil.transport.frame_io import FrameIO, open_bus
+    from hil.node.control_node import ControlNode
+    from hil.control.controller import Controller, Supervision
+    from hil.timing import run_fixed_rate, tuned
     from hil.protocol import default_codec
-    from hil.rig_io import RigInterface
-    from hil.run import controller_filters
-    from hil.sim import rig_in_thread
+    from hil.node.rig_io import RigInterface
+    from hil.app.run import controller_filters
+    from hil.app.sim import rig_in_thread
 
     p, design = _make_parts(c)
     codec = default_codec()
@@ -232,14 +232,14 @@ def _tuning_args(tuning: Any) -> list[str]:
 
 def _run_twoproc(c: dict[str, Any], tuning: Any, period: float, duration: float, notes: list[str],
                  start_cyc: Callable[[], Any], bus_load_thread: Callable[..., Any]) -> dict[str, Any]:
-    from hil.bench_frames import FrameRecorder, StampingBus, load_records, realtime_offset
-    from hil.bus import FrameIO, open_bus
-    from hil.control_node import ControlNode
-    from hil.controller import Controller, Supervision
-    from hil.loop import run_fixed_rate, tuned
+    from hil.transport.records import FrameRecorder, StampingBus, load_records, realtime_offset
+    from hil.transport.frame_io import FrameIO, open_bus
+    from hil.node.control_node import ControlNode
+    from hil.control.controller import Controller, Supervision
+    from hil.timing import run_fixed_rate, tuned
     from hil.protocol import default_codec
-    from hil.rig_io import RigInterface
-    from hil.run import controller_filters
+    from hil.node.rig_io import RigInterface
+    from hil.app.run import controller_filters
 
     interface = c["interface"] or "udp_multicast"
     channel = c["channel"] or DEFAULT_CHANNEL
@@ -257,7 +257,7 @@ def _run_twoproc(c: dict[str, Any], tuning: Any, period: float, duration: float,
     rig_proc = subprocess.Popen(rig_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     load_proc = None
     if "bus" in c["scenario"]:
-        load_proc = subprocess.Popen([sys.executable, "-m", "hil.bench_load", *bus_args, "--percent",
+        load_proc = subprocess.Popen([sys.executable, "-m", "hil.suites.bench.load", *bus_args, "--percent",
                                       str(c["bus_load_pct"]), "--line-bitrate", str(c["bitrate"])],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     ctl_ids = {f["can_id"] for f in controller_filters()}
@@ -309,13 +309,13 @@ def _run_twoproc(c: dict[str, Any], tuning: Any, period: float, duration: float,
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m hil.bench_run CASE_JSON``: run one case, print its figures as one JSON line."""
+    """``python -m hil.suites.bench.case CASE_JSON``: run one case, print its figures as one JSON line."""
     argv = sys.argv[1:] if argv is None else argv
     case = json.loads(argv[0])
     try:
         result = run_case(case)
     except Exception as err:  # reported to the parent, which prints it
-        from hil.loop import TuningError
+        from hil.timing import TuningError
 
         kind = "tuning" if isinstance(err, TuningError) else type(err).__name__
         print(json.dumps({"error": f"{kind}: {err}"}))

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from hil.design import Design
+from hil.control.design import Design
 
 
 class StateEstimator:
