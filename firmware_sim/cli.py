@@ -8,34 +8,44 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import time
 from collections.abc import Sequence
 
+from firmware_sim.faults import add_fault_arguments, faults_from_args
 from firmware_sim.rig import Rig, run_realtime
-from hil import params as params_mod
-from hil.transport.frame_io import FrameIO, add_bus_arguments, bus_from_args, filter_ids, id_filters
-from hil.cli.main import _finite, _Parser, _positive, add_fault_arguments, faults_from_args, tuning_from_args
+from hil.cli.args import (
+    EXIT_OK,
+    EXIT_USAGE,
+    Parser,
+    add_bus_arguments,
+    add_params_arguments,
+    add_tuning_arguments,
+    bus_options_from_args,
+    finite,
+    install_stop_signals,
+    params_from_args,
+    positive,
+    tuning_from_args,
+)
 from hil.errors import HilError
+from hil.protocol import default_codec, rig_ids
 from hil.timing import RealClock, Tuning, TuningError, tuned
-from hil.protocol import default_codec
+from hil.transport import open_frame_io
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``firmware-sim`` argument parser."""
-    p = _Parser(prog="firmware-sim", description="Simulated inverted-pendulum rig on a CAN bus.")
+    p = Parser(prog="firmware-sim", description="Simulated inverted-pendulum rig on a CAN bus.")
     add_bus_arguments(p)
-    p.add_argument("--params", default="default", metavar="PRESET|FILE", help="rig parameters (preset or TOML)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override one parameter (repeatable)")
-    p.add_argument("--theta0", type=_finite, default=0.0, help="initial angle from upright [rad]")
-    p.add_argument("--x0", type=_finite, default=0.0, help="initial cart position [m]")
-    p.add_argument("--duration", type=_positive, default=None, help="seconds to run (default: until SIGINT)")
+    add_params_arguments(p)
+    p.add_argument("--theta0", type=finite, default=0.0, help="initial angle from upright [rad]")
+    p.add_argument("--x0", type=finite, default=0.0, help="initial cart position [m]")
+    p.add_argument("--duration", type=positive, default=None, help="seconds to run (default: until SIGINT)")
     p.add_argument("--seed", type=int, default=0, help="random seed (disturbances)")
-    p.add_argument("--disturbance", type=_finite, default=0.0, help="random force on the cart, std [N]")
+    p.add_argument("--disturbance", type=finite, default=0.0, help="random force on the cart, std [N]")
     p.add_argument("--json", action="store_true", help="print the final counters as JSON")
-    p.add_argument("--stall-gap", type=_positive, default=0.005, metavar="S",
+    p.add_argument("--stall-gap", type=positive, default=0.005, metavar="S",
                    help="a gap over this between the rig's own clock reads is a stall of the simulating host: "
                         "the simulated world pauses through it (default 0.005 s; raise it on a slow VM)")
     p.add_argument("--hold", choices=("off", "start", "always"), default="start",
@@ -43,51 +53,38 @@ def build_parser() -> argparse.ArgumentParser:
                         "'start' only at power-up (default), 'always' also after every disable (so a restarted "
                         "controller can catch it again), 'off' never")
     add_fault_arguments(p)
-    t = p.add_argument_group("timing (hil bench)")
+    t = add_tuning_arguments(p, loop=False)
     t.add_argument("--frame-log", metavar="FILE.csv", default=None,
-                   help="write every frame sent and received with its time (CLOCK_MONOTONIC) at exit")
-    t.add_argument("--timer-slack-ns", type=int, default=None, help="timer slack of the rig's loop [ns]")
-    t.add_argument("--fifo", type=int, default=None, metavar="PRIO", help="run the rig's loop SCHED_FIFO")
-    t.add_argument("--cpu", default=None, metavar="N[,M]", help="pin the rig to these CPUs")
+                   help="write every frame sent and received with its time (CLOCK_MONOTONIC) at exit (hil bench)")
     return p
-
-
-def rig_filters() -> list[dict[str, int]]:
-    """Kernel filters for what the rig takes: the motor command (and the controller's heartbeat)."""
-    ids = default_codec().ids
-    return id_filters([ids["MotorCommand"], ids["HeartbeatHil"]])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``firmware-sim``."""
     args = build_parser().parse_args(argv)
-    stop: list[str] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, frame: stop.append(signal.Signals(signum).name))
-    try:
-        p = params_mod.load(args.params)
-        if args.overrides:
-            p = params_mod.override(p, args.overrides)
-        faults = faults_from_args(args)
-        tuning = tuning_from_args(args, base=Tuning())  # hil run's reading of --timer-slack-ns/--fifo/--cpu
-        bus = bus_from_args(args, can_filters=rig_filters())
-    except HilError as err:
-        print(f"firmware-sim: error: {err}", file=sys.stderr)
-        return 2
+    stop = install_stop_signals()
     clock = RealClock()
     recorder = None
     if args.frame_log:
         from hil.transport.records import FrameRecorder
 
         recorder = FrameRecorder()
-    io = FrameIO(bus, time_source=clock.now, listener=recorder, accept_ids=filter_ids(rig_filters()))
+    try:
+        p = params_from_args(args)
+        faults = faults_from_args(args)
+        tuning = tuning_from_args(args, base=Tuning())  # hil run's reading of --timer-slack-ns/--fifo/--cpu
+        io = open_frame_io(bus_options_from_args(args), clock.now, accept=rig_ids(default_codec()),
+                           listener=recorder)
+    except HilError as err:
+        print(f"firmware-sim: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
     try:
         rig = Rig(p, io, theta0=args.theta0, x0=args.x0, disturbance_std=args.disturbance, seed=args.seed,
                   t0=clock.now(), faults=faults, hold=args.hold)
     except ValueError as err:
         io.shutdown()
         print(f"firmware-sim: error: {err}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     until = clock.now() + args.duration if args.duration else None
     wall0 = time.perf_counter()
     try:
@@ -95,7 +92,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             run_realtime(rig, clock, until=until, should_stop=lambda: bool(stop), max_gap=args.stall_gap)
     except TuningError as err:
         print(f"firmware-sim: error: {err}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     finally:
         io.shutdown()
         if recorder is not None:
@@ -106,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(json.dumps(out, indent=2) if args.json else
           f"firmware-sim: {out['seconds']:.1f} s, sent {out['sent']}, received {out['received']}, "
           f"theta {s.theta:.4f} rad, x {s.x:.4f} m, end-stop impacts {s.impacts}")
-    return 0
+    return EXIT_OK
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -5,8 +5,10 @@ from __future__ import annotations
 import math
 
 from hil.params import Encoders
+from hil.protocol import default_codec
 
-COUNT_BITS = 24  # the EncoderSample's count fields (the DBC); hardware counters wrap at this width
+# the EncoderSample's count fields (the DBC); hardware counters wrap at this width
+COUNT_BITS = default_codec().signal_bits("EncoderSample", "CartCount")
 
 
 def wrap_signed(value: int, bits: int = COUNT_BITS) -> int:

@@ -14,9 +14,9 @@ same keys.
 
 from __future__ import annotations
 
+import argparse
 import math
 import random
-import sys
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,12 +26,8 @@ from typing import Any
 import can
 
 from hil.errors import ParamsError
+from hil.params import read_toml
 from hil.protocol import Codec, EncoderSample, MotorCommand, default_codec
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 # name -> (allowed keys with defaults, one-line description)
 FAULTS: dict[str, tuple[dict[str, Any], str]] = {
@@ -52,8 +48,8 @@ FAULTS: dict[str, tuple[dict[str, Any], str]] = {
 COMMON = {"start": 0.0, "duration": math.inf, "seed": 0}
 _RANGES: dict[str, tuple[float, float]] = {
     "rate": (0.0, 1.0), "burst": (1, 10**6), "cycles": (0, 10**6), "delay": (0.0, 3600.0), "bits": (1, 64),
-    "counts": (-(2**23), 2**23 - 1), "samples": (1, 10**9), "id": (0, 0x7FF), "per_cycle": (0, 1000),
-    "voltage": (-30.0, 30.0),  # the MotorCommand's Voltage range in the DBC
+    "counts": default_codec().signal_limits("EncoderSample", "CartCount"), "samples": (1, 10**9), "id": (0, 0x7FF),
+    "per_cycle": (0, 1000), "voltage": default_codec().signal_limits("MotorCommand", "Voltage"),
 }
 
 
@@ -127,12 +123,7 @@ def parse_fault(spec: str) -> Fault:
 
 def load_faults(path: str | Path) -> list[Fault]:
     """The ``[[fault]]`` tables of a TOML scenario file."""
-    try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as err:
-        raise ParamsError(f"{path}: cannot read: {err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ParamsError(f"{path}: not valid TOML: {err}") from None
+    data = read_toml(path)
     tables = data.get("fault", [])
     if not isinstance(tables, list) or set(data) - {"fault"}:
         raise ParamsError(f"{path}: expected only [[fault]] tables")
@@ -276,8 +267,8 @@ class FaultyIO:
                 cart += int(f.get("counts"))
             self._glitched[i] += 1
             self.injected["glitched_encoder"] += 1
-        lim = 2**23 - 1
-        rec = EncoderSample(max(-lim, min(lim, cart)), max(-lim, min(lim, pend)), rec.counter)
+        lo, hi = (int(v) for v in self.codec.signal_limits("EncoderSample", "CartCount"))
+        rec = EncoderSample(max(lo, min(hi, cart)), max(lo, min(hi, pend)), rec.counter)
         return self.codec.encode(rec)[1]
 
     def _corrupt(self, data: bytes, rng: random.Random, bits: int, keep_crc: bool) -> bytes:
@@ -331,3 +322,18 @@ class FaultyIO:
                 arb, data = self.codec.encode(MotorCommand(float(f.get("voltage")), True, self._foreign_counter))
                 self._foreign_counter = (self._foreign_counter + 7) % 16
                 self._send(arb, data, "foreign_commands")
+
+
+def add_fault_arguments(p: argparse.ArgumentParser) -> None:
+    """``--fault NAME[:k=v,...]`` (repeatable) and ``--faults FILE.toml``."""
+    p.add_argument("--fault", dest="fault_specs", action="append", default=[], metavar="NAME[:key=value,...]",
+                   help=f"inject a fault in the simulated rig (repeatable): {', '.join(FAULTS)}")
+    p.add_argument("--faults", dest="fault_file", metavar="FILE.toml", help="a fault scenario ([[fault]] tables)")
+
+
+def faults_from_args(args: argparse.Namespace) -> list[Fault]:
+    """The faults given by :func:`add_fault_arguments` options; :class:`ParamsError` for a bad one."""
+    faults = [parse_fault(s) for s in args.fault_specs]
+    if args.fault_file:
+        faults += load_faults(args.fault_file)
+    return faults

@@ -16,9 +16,9 @@ import can
 
 from firmware_sim.driver import MotorDriver
 from firmware_sim.encoder import to_counts
-from hil.transport.frame_io import FrameIO
 from hil.params import Encoders
 from hil.protocol import Codec, DriverStatus, EncoderSample, Heartbeat, MotorCommand, NodeState, next_counter
+from hil.transport import FrameIO
 
 
 class Periodic:
@@ -84,6 +84,7 @@ class DriverNode:
         self.io, self.codec, self.driver = io, codec, driver
         self.command_id = codec.frame_id("MotorCommand")
         self.status_due = Periodic(codec.period("DriverStatus"))
+        self.current_range = codec.signal_limits("DriverStatus", "Current")  # what the status frame can carry [A]
         self.heartbeat_due = Periodic(codec.period("HeartbeatDriver"))
         self.status_counter = 0
         self.hb_counter = 0
@@ -111,8 +112,9 @@ class DriverNode:
     def status(self, current: float, at_stop: int) -> DriverStatus:
         """The status record for the driver's present state (pure)."""
         d = self.driver
+        lo, hi = self.current_range
         return DriverStatus(
-            applied_voltage=round(d.output(at_stop), 3), current=max(-30.0, min(30.0, current)),
+            applied_voltage=round(d.output(at_stop), 3), current=max(lo, min(hi, current)),
             enabled=d.enabled, watchdog_tripped=d.watchdog_tripped, fault_latched=d.fault_latched,
             end_stop_neg=at_stop < 0, end_stop_pos=at_stop > 0, clamped=d.clamped,
             counter=self.status_counter, rejected_count=d.rejected % 256,

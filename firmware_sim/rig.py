@@ -19,9 +19,9 @@ from firmware_sim.driver import MotorDriver
 from firmware_sim.faults import Fault, FaultyIO
 from firmware_sim.nodes import DriverNode, EncoderNode
 from firmware_sim.plant import Plant
-from hil.transport.frame_io import FrameIO
 from hil.params import RigParams
 from hil.protocol import Codec, default_codec
+from hil.transport import FrameIO
 
 
 class Rig:

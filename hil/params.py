@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -308,25 +308,34 @@ def from_mapping(data: Mapping[str, Any], *, source: str = "<mapping>") -> RigPa
         raise ParamsError(f"{source}: {err}") from None
 
 
-def load(spec: str | Path) -> RigParams:
-    """A preset by name, or a TOML file by path; clear :class:`ParamsError` on any problem."""
-    spec_s = str(spec)
-    if spec_s in PRESETS:
-        return validate(preset(spec_s))
-    path = Path(spec_s)
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """A TOML file's tables; :class:`ParamsError` naming the file when it cannot be read or parsed."""
     try:
-        exists = path.exists()
-    except (OSError, ValueError):  # a name too long for the file system, a NUL byte
-        exists = False
-    if not exists:
-        raise ParamsError(f"{spec_s!r} is neither a preset ({', '.join(PRESETS)}) nor an existing file")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as err:
         raise ParamsError(f"{path}: not valid TOML: {err}") from None
+    except UnicodeDecodeError as err:
+        raise ParamsError(f"{path}: cannot read: not UTF-8 text ({err})") from None
     except OSError as err:
         raise ParamsError(f"{path}: cannot read: {err}") from None
-    return from_mapping(data, source=str(path))
+
+
+def load(spec: str | Path, overrides: Sequence[str] = ()) -> RigParams:
+    """A preset by name, or a TOML file by path, with ``section.key=value`` ``overrides`` applied (see
+    :func:`override`); clear :class:`ParamsError` on any problem. The one way a command loads parameters."""
+    spec_s = str(spec)
+    if spec_s in PRESETS:
+        p = validate(preset(spec_s))
+    else:
+        path = Path(spec_s)
+        try:
+            exists = path.exists()
+        except (OSError, ValueError):  # a name too long for the file system, a NUL byte
+            exists = False
+        if not exists:
+            raise ParamsError(f"{spec_s!r} is neither a preset ({', '.join(PRESETS)}) nor an existing file")
+        p = from_mapping(read_toml(path), source=str(path))
+    return override(p, list(overrides)) if overrides else p
 
 
 def override(p: RigParams, assignments: list[str]) -> RigParams:

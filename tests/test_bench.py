@@ -10,7 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.suites.bench.command import build_cases, main, sweep_summary
+from hil.cli.bench import build_cases
+from hil.cli.main import main as hil_main
 from hil.suites.bench.load import (
     frame_bits,
     load_frame_rate,
@@ -28,6 +29,7 @@ from hil.suites.bench.stats import (
     loop_stats,
     pair_first,
 )
+from hil.suites.bench.suite import sweep_summary
 from hil.timing import SimClock, phase_lock, run_fixed_rate
 
 P = 1e-3
@@ -287,8 +289,8 @@ def test_a_rate_whose_case_crashed_does_not_hold_in_the_sweep():
 
 
 def test_build_cases_product_and_usage_errors(capsys):
-    from hil.suites.bench.command import add_bench_parser
-    from hil.cli.main import _Parser
+    from hil.cli.args import Parser as _Parser
+    from hil.cli.bench import register as add_bench_parser
 
     parser = _Parser(prog="hil")
     add_bench_parser(parser.add_subparsers(dest="command", parser_class=_Parser))
@@ -297,18 +299,19 @@ def test_build_cases_product_and_usage_errors(capsys):
     assert len(cases) == 8
     assert {c["rate"] for c in cases} == {500.0, 1000.0}
     with pytest.raises(SystemExit) as err:
-        main(["--scenario", "nonsense"])
+        hil_main(["bench", "--scenario", "nonsense"])
     assert err.value.code == 2
     with pytest.raises(SystemExit) as err:
-        main(["--duration", "1", "--cycles", "100"])
+        hil_main(["bench", "--duration", "1", "--cycles", "100"])
     assert err.value.code == 2
 
 
 @pytest.mark.parametrize("options", [[], ["--no-tuning"], ["--spin-us", "50", "--cpu", "1"], ["--fifo", "80"],
                                      ["--no-tuning", "--timer-slack-ns", "1"]])
 def test_bench_and_run_read_the_shared_tuning_options_alike(options):
-    from hil.suites.bench.command import tuning_from_args as bench_tuning
-    from hil.cli.main import build_parser, tuning_from_args
+    from hil.cli.args import tuning_from_args
+    from hil.cli.bench import tuning_from_args as bench_tuning
+    from hil.cli.main import build_parser
 
     parser = build_parser()
     run = tuning_from_args(parser.parse_args(["run", "-i", "virtual", "-c", "x", *options]))
@@ -326,7 +329,7 @@ def test_bench_and_run_read_the_shared_tuning_options_alike(options):
 
 
 def test_the_bench_adds_its_own_gc_and_prealloc_switches_to_them():
-    from hil.suites.bench.command import tuning_from_args as bench_tuning
+    from hil.cli.bench import tuning_from_args as bench_tuning
     from hil.cli.main import build_parser
 
     t = bench_tuning(build_parser().parse_args(["bench", "--no-tuning", "--gc-freeze"]))

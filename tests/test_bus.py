@@ -10,17 +10,17 @@ import pytest
 
 from firmware_sim.rig import Rig, run_realtime
 from hil import params
-from hil.transport.frame_io import FrameIO, id_filters, open_bus, parse_bus_kwargs
 from hil.errors import BusError
-from hil.timing import RealClock
-from hil.protocol import default_codec
 from hil.node.rig_io import RigInterface
+from hil.protocol import default_codec
+from hil.timing import RealClock
+from hil.transport import BusOptions, FrameIO, id_filters, open_bus, parse_bus_kwargs
 
 
 def pair(**kw):
     ch = uuid.uuid4().hex
-    return (FrameIO(open_bus("virtual", ch, ignore_config=True), **kw),
-            FrameIO(open_bus("virtual", ch, ignore_config=True)))
+    return (FrameIO(open_bus(BusOptions.virtual(ch)), **kw),
+            FrameIO(open_bus(BusOptions.virtual(ch))))
 
 
 def test_a_drain_goes_past_frames_that_are_not_ours():
@@ -47,10 +47,10 @@ def test_error_frames_always_pass_the_filter():
 
 def test_own_echoes_are_dropped_but_a_different_frame_on_the_same_id_is_not():
     ch = uuid.uuid4().hex
-    io = FrameIO(open_bus("virtual", ch, ignore_config=True, receive_own_messages=True))
+    io = FrameIO(open_bus(BusOptions.virtual(ch), receive_own_messages=True))
     io.send(0x101, b"\x01\x02")
     assert io.recv(0.0) is None and io.stats["rx_own_echo"] == 1
-    other = FrameIO(open_bus("virtual", ch, ignore_config=True))
+    other = FrameIO(open_bus(BusOptions.virtual(ch)))
     other.send(0x101, b"\x09\x09")
     m = io.recv(0.0)
     assert m is not None and bytes(m.data) == b"\x09\x09"
@@ -59,7 +59,7 @@ def test_own_echoes_are_dropped_but_a_different_frame_on_the_same_id_is_not():
 
 
 def test_a_closed_bus_is_counted_not_raised():
-    io = FrameIO(open_bus("virtual", uuid.uuid4().hex, ignore_config=True))
+    io = FrameIO(open_bus(BusOptions.virtual(uuid.uuid4().hex)))
     io.bus.shutdown()
     assert io.send(0x101, b"\x00") is False and io.stats["tx_error"] == 1
     assert io.recv(0.0) is None and io.stats["rx_fault"] == 1
@@ -67,9 +67,9 @@ def test_a_closed_bus_is_counted_not_raised():
 
 def test_opening_errors_are_bus_errors_with_a_hint():
     with pytest.raises(BusError, match="cannot open CAN bus socketcan:nonexistent9"):
-        open_bus("socketcan", "nonexistent9", ignore_config=True)
+        open_bus(BusOptions(interface="socketcan", channel="nonexistent9", ignore_config=True))
     with pytest.raises(BusError, match="no --interface"):
-        open_bus(None, None, ignore_config=True)
+        open_bus(BusOptions(ignore_config=True))
 
 
 def test_bus_kwargs_and_filters():
@@ -81,7 +81,7 @@ def test_bus_kwargs_and_filters():
 
 
 def test_commands_the_bus_refuses_reach_the_controller_with_the_backends_words():
-    io = FrameIO(open_bus("virtual", uuid.uuid4().hex, ignore_config=True))
+    io = FrameIO(open_bus(BusOptions.virtual(uuid.uuid4().hex)))
     io.bus.shutdown()
     rig = RigInterface(io, default_codec(), params.load("default").encoders)
     assert [rig.write(0.0, 1.0, True) for _ in range(3)] == [False] * 3
@@ -90,7 +90,7 @@ def test_commands_the_bus_refuses_reach_the_controller_with_the_backends_words()
 
 
 def test_the_rig_loop_waits_instead_of_spinning_on_a_bus_that_fails_at_once():
-    io = FrameIO(open_bus("virtual", uuid.uuid4().hex, ignore_config=True))
+    io = FrameIO(open_bus(BusOptions.virtual(uuid.uuid4().hex)))
     rig = Rig(params.load("default"), io)
     io.bus.shutdown()
     clock = RealClock()

@@ -11,10 +11,11 @@ import pytest
 
 from firmware_sim.rig import Rig, run_realtime
 from hil import params
-from hil.transport.frame_io import FrameIO, open_bus
 from hil.app.check import run_check
+from hil.cli.check import check_options_from_args
 from hil.cli.main import build_parser
 from hil.timing import RealClock
+from hil.transport import BusOptions, FrameIO, open_bus
 
 P = params.load("default")
 
@@ -22,7 +23,7 @@ P = params.load("default")
 def check_against_rig(rig_params: params.RigParams, *extra: str, theta0: float = math.pi) -> dict:
     ch = f"check-{uuid.uuid4().hex}"
     clock = RealClock()
-    io = FrameIO(open_bus("virtual", ch, ignore_config=True), time_source=clock.now)
+    io = FrameIO(open_bus(BusOptions.virtual(ch)), time_source=clock.now)
     rig = Rig(rig_params, io, theta0=theta0, t0=clock.now())
     stop = threading.Event()
     th = threading.Thread(target=run_realtime, args=(rig, clock), kwargs={"should_stop": stop.is_set}, daemon=True)
@@ -30,7 +31,7 @@ def check_against_rig(rig_params: params.RigParams, *extra: str, theta0: float =
     try:
         args = build_parser().parse_args(["check", "-i", "virtual", "-c", ch, "--ignore-config", "--duration", "1",
                                           *extra])
-        return run_check(P, args)
+        return run_check(P, check_options_from_args(args))
     finally:
         stop.set()
         th.join(2)
@@ -62,5 +63,5 @@ def test_a_cart_encoder_counting_backwards_is_reported():
 def test_no_rig_on_the_bus_is_a_clear_problem():
     ch = f"check-{uuid.uuid4().hex}"
     args = build_parser().parse_args(["check", "-i", "virtual", "-c", ch, "--ignore-config", "--duration", "0.3"])
-    r = run_check(P, args)
+    r = run_check(P, check_options_from_args(args))
     assert not r["ok"] and "no EncoderSample frames" in r["problems"]

@@ -8,8 +8,8 @@ import pytest
 
 from hil import params
 from hil.control.controller import Controller, Mode, Supervision
-from hil.protocol import DriverStatus, EncoderSample
 from hil.node.rig_io import Reading
+from hil.protocol import DriverStatus, EncoderSample
 
 from .conftest import cached_design
 

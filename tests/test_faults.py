@@ -28,8 +28,8 @@ from firmware_sim.driver import MotorDriver
 from firmware_sim.faults import FAULTS, Fault, FaultyIO, load_faults, parse_fault
 from hil import params
 from hil.errors import ParamsError
-from hil.suites.faults import FAULT_AT, SCENARIOS, Scenario, run_scenario
 from hil.protocol import EncoderSample, Heartbeat, MotorCommand, NodeState, default_codec
+from hil.suites.faults import FAULT_AT, SCENARIOS, Scenario, run_scenario
 
 from .conftest import cached_design
 

@@ -24,11 +24,11 @@ from firmware_sim.driver import MotorDriver
 from firmware_sim.faults import COMMON, FAULTS, FaultyIO, parse_fault
 from firmware_sim.nodes import DriverNode
 from hil import params
-from hil.transport.frame_io import FrameIO, open_bus
-from hil.errors import ParamsError
-from hil.protocol import DROP_REASONS, EncoderSample, Heartbeat, MotorCommand, NodeState, default_codec
-from hil.node.rig_io import DROPPED, RigInterface
 from hil.app.sim import SimConfig, run_sim
+from hil.errors import ParamsError
+from hil.node.rig_io import DROPPED, RigInterface
+from hil.protocol import DROP_REASONS, EncoderSample, Heartbeat, MotorCommand, NodeState, default_codec
+from hil.transport import BusOptions, FrameIO, open_bus
 
 from .conftest import cached_design
 
@@ -122,8 +122,8 @@ def test_the_summary_reports_every_controller_key_but_the_accepted_kinds_as_drop
 @given(st.lists(st.lists(any_frames, max_size=20), max_size=5))
 def test_the_controller_counts_every_frame_it_reads_once(batches: list[list[can.Message]]):
     channel = f"fuzz-{uuid.uuid4().hex[:12]}"
-    tx = open_bus("virtual", channel, ignore_config=True)
-    rx = open_bus("virtual", channel, ignore_config=True)
+    tx = open_bus(BusOptions.virtual(channel))
+    rx = open_bus(BusOptions.virtual(channel))
     try:
         now = [0.0]
         rig = RigInterface(FrameIO(rx, time_source=lambda: now[0]), CODEC, P.encoders)
@@ -334,7 +334,7 @@ def test_a_fault_that_parses_runs_in_the_rig_without_raising(spec: str):
     except ParamsError:
         return
     assume(all(abs(int(v)) <= 50 for k, v in f.params.items() if k in ("per_cycle", "cycles", "burst")))
-    bus = open_bus("virtual", f"fuzz-{uuid.uuid4().hex[:12]}", ignore_config=True)
+    bus = open_bus(BusOptions.virtual(f"fuzz-{uuid.uuid4().hex[:12]}"))
     try:
         clock = [0.0]
         fio = FaultyIO(FrameIO(bus), [f], now=lambda: clock[0], codec=CODEC)
@@ -380,7 +380,7 @@ LONG = "p" * 300  # longer than a file name may be (NAME_MAX 255)
     ["firmware_sim.cli", "-i", "no-such-interface", "-c", "x"],
     ["firmware_sim.cli", "-i", "virtual", "-c", "x", "--cpu", "a"],
     ["firmware_sim.cli", "-i", "virtual", "-c", "x", "--fifo", "0"],
-    ["hil.suites.bench.command", "--fifo", "0"],
+    ["hil.cli", "bench", "--fifo", "0"],
     pytest.param(["firmware_sim.cli", "-i", "virtual", "-c", "x", "--params", LONG],
                  id="firmware-sim-params-name-too-long"),
 ])

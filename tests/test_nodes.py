@@ -10,9 +10,9 @@ import pytest
 from firmware_sim.driver import MotorDriver
 from firmware_sim.nodes import DriverNode, EncoderNode, Periodic
 from hil import params
-from hil.transport.frame_io import FrameIO, open_bus
-from hil.protocol import EncoderSample, MotorCommand, default_codec
 from hil.node.rig_io import RigInterface
+from hil.protocol import EncoderSample, MotorCommand, default_codec
+from hil.transport import BusOptions, FrameIO, open_bus
 
 codec = default_codec()
 
@@ -20,7 +20,7 @@ codec = default_codec()
 @pytest.fixture
 def buses():
     ch = f"test-{uuid.uuid4().hex}"
-    a, b = open_bus("virtual", ch, ignore_config=True), open_bus("virtual", ch, ignore_config=True)
+    a, b = open_bus(BusOptions.virtual(ch)), open_bus(BusOptions.virtual(ch))
     yield FrameIO(a, time_source=lambda: 0.0), FrameIO(b, time_source=lambda: 0.0)
     a.shutdown()
     b.shutdown()

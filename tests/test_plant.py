@@ -10,8 +10,8 @@ import pytest
 from firmware_sim.encoder import to_counts, wrap_signed
 from firmware_sim.plant import Plant
 from hil import params
-from hil.protocol import EncoderSample
 from hil.node.rig_io import calibrate
+from hil.protocol import EncoderSample
 
 
 def frictionless_free_cart() -> params.RigParams:

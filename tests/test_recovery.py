@@ -6,11 +6,11 @@ import can
 
 from firmware_sim.faults import parse_fault
 from hil import params
-from hil.transport.frame_io import describe_error_frame
-from hil.control.controller import Controller, Mode, Supervision
-from hil.protocol import EncoderSample
-from hil.node.rig_io import Reading
 from hil.app.sim import SimConfig, run_sim
+from hil.control.controller import Controller, Mode, Supervision
+from hil.node.rig_io import Reading
+from hil.protocol import EncoderSample
+from hil.transport import describe_error_frame
 
 from .conftest import cached_design
 

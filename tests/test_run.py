@@ -10,10 +10,11 @@ import pytest
 
 from firmware_sim.rig import Rig, run_realtime
 from hil import params
-from hil.transport.frame_io import FrameIO, open_bus
-from hil.cli.main import build_parser
-from hil.timing import RealClock
 from hil.app.run import run_controller
+from hil.cli.main import build_parser
+from hil.cli.run import run_options_from_args
+from hil.timing import RealClock
+from hil.transport import BusOptions, FrameIO, open_bus
 
 from .conftest import cached_design
 
@@ -23,7 +24,7 @@ P = params.load("default")
 def start_rig(channel: str, stop: threading.Event, *, delay: float = 0.5, lifetime: float | None = None):
     """The rig in a thread, powered up ``delay`` s from now (the controller is waiting by then) at 0.1 rad."""
     clock = RealClock()
-    io = FrameIO(open_bus("virtual", channel, ignore_config=True), time_source=clock.now)
+    io = FrameIO(open_bus(BusOptions.virtual(channel)), time_source=clock.now)
     holder: list[Rig] = []
 
     def power_up() -> None:
@@ -51,7 +52,8 @@ def test_hil_run_balances_the_rig_on_a_bus_and_leaves_the_motor_off():
     args = build_parser().parse_args(["run", "-i", "virtual", "-c", ch, "--ignore-config", "--duration", "4",
                                       "--rate", "200", "--no-tuning"])
     try:
-        summary, node = run_controller(P, cached_design("default", rate=200.0), args, should_stop=lambda: False)
+        summary, node = run_controller(P, cached_design("default", rate=200.0), run_options_from_args(args),
+                                       should_stop=lambda: False)
         time.sleep(0.1)  # the rig takes the last frames
     finally:
         stop.set()
@@ -81,7 +83,8 @@ def test_hil_run_stops_on_stale_encoder_data_when_the_rig_goes_away():
     args = build_parser().parse_args(["run", "-i", "virtual", "-c", ch, "--ignore-config", "--duration", "5",
                                       "--rate", "200"])
     try:
-        summary, node = run_controller(P, cached_design("default", rate=200.0), args, should_stop=lambda: False)
+        summary, node = run_controller(P, cached_design("default", rate=200.0), run_options_from_args(args),
+                                       should_stop=lambda: False)
     finally:
         stop.set()
         th.join(2)

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from hil import params
+from hil.app.sim import SimConfig, run_sim
 from hil.control.controller import Mode
 from hil.protocol import EncoderSample, MotorCommand, default_codec
-from hil.app.sim import SimConfig, run_sim
 
 from .conftest import cached_design
 

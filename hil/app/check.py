@@ -13,45 +13,41 @@
 
 from __future__ import annotations
 
-import argparse
-import math
+import time
 from collections import defaultdict
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from hil.transport.frame_io import FrameIO, bus_from_args, filter_ids, id_filters, wall_offset
-from hil.timing import RealClock
+from hil.node.rig_io import RigInterface, calibrate, centring_offset, hanging_offset
 from hil.params import RigParams
-from hil.protocol import DriverStatus, EncoderSample, Heartbeat, RollingCounter, default_codec
-from hil.node.rig_io import RigInterface, calibrate
+from hil.protocol import Codec, DriverStatus, EncoderSample, Heartbeat, RollingCounter, all_ids, default_codec
+from hil.timing import RealClock
+from hil.transport import BusOptions, open_frame_io
 
 RATE_TOLERANCE = 0.2  # a message's measured rate may differ from the DBC's by this share
 MIN_MOTION_M = 1e-3  # the motor test must move the cart at least this far [m]
+POLL_S = 0.001  # how often the listener drains the bus [s]
 
 
-def add_check_parser(sub: Any) -> argparse.ArgumentParser:
-    """Register ``check`` on ``hil``'s subparsers."""
-    from hil.transport.frame_io import add_bus_arguments
-    from hil.cli.main import _add_params_args, _positive
+@dataclass(frozen=True)
+class CheckOptions:
+    """What ``hil check`` does: the bus, how long to listen [s], and the motor test (voltage [V], pulse [s])."""
 
-    c = sub.add_parser("check", help="bring-up check of a rig: frames, rates, encoders, driver; --motor-test")
-    _add_params_args(c)
-    add_bus_arguments(c)
-    c.add_argument("--duration", type=_positive, default=3.0, help="seconds to listen (default 3)")
-    c.add_argument("--motor-test", action="store_true", help="then pulse the motor and check the direction")
-    c.add_argument("--volts", type=_positive, default=1.5, help="motor-test voltage [V] (default 1.5)")
-    c.add_argument("--pulse", type=_positive, default=0.2, help="motor-test pulse length [s] (default 0.2)")
-    c.add_argument("--json", action="store_true", help="machine-readable report")
-    return c
+    bus: BusOptions
+    duration: float = 3.0
+    motor_test: bool = False
+    volts: float = 1.5
+    pulse: float = 0.2
 
 
 class _Listener:
-    """Per-message statistics of what arrives."""
+    """Per-message statistics of what arrives, fed by the hardware interface's observer."""
 
-    def __init__(self, p: RigParams) -> None:
+    def __init__(self, p: RigParams, codec: Codec) -> None:
         self.p = p
-        self.codec = default_codec()
+        self.codec = codec
         self.times: dict[str, list[float]] = defaultdict(list)
         self.errors: dict[str, int] = defaultdict(int)
         self.counters = {"EncoderSample": RollingCounter(8, 127)}
@@ -59,15 +55,13 @@ class _Listener:
         self.pend: list[int] = []
         self.status: DriverStatus | None = None
         self.heartbeats: dict[str, str] = {}
-        self.names = {v: k for k, v in self.codec.ids.items()}
 
-    def take(self, msg: Any, now: float) -> None:
-        rec, reason = self.codec.classify(msg)
+    def take(self, kind: str, rec: Any, stamp: float) -> None:
+        """One frame the hardware interface read: its message name (or drop reason), record, stamp [s]."""
         if rec is None:
-            self.errors[reason] += 1
+            self.errors[kind] += 1
             return
-        name = self.names[msg.arbitration_id]
-        self.times[name].append(now)
+        self.times[kind].append(stamp)
         if isinstance(rec, EncoderSample):
             self.counters["EncoderSample"].check(rec.counter)
             self.cart.append(rec.cart_count)
@@ -98,16 +92,14 @@ class _Listener:
         if self.cart:
             cart, pend = np.asarray(self.cart), np.asarray(self.pend)
             theta, x = calibrate(enc, EncoderSample(int(cart[-1]), int(pend[-1]), 0))
-            mean_pend = float(pend.mean())
-            hanging_offset = math.pi - enc.pend_sign * (mean_pend + 0.5) * enc.pend_rad_per_count
             out["encoders"] = {
                 "cart_counts_range": [int(cart.min()), int(cart.max())],
                 "pend_counts_range": [int(pend.min()), int(pend.max())],
                 "cart_moved": bool(cart.max() != cart.min()), "pendulum_moved": bool(pend.max() != pend.min()),
                 "theta_rad": theta, "x_m": x,
                 "calibration_hint": {
-                    "pend_offset_rad_if_hanging_now": math.remainder(hanging_offset, 2 * math.pi),
-                    "cart_offset_m_to_zero_here": float(-enc.cart_sign * (cart.mean() + 0.5) * enc.cart_m_per_count),
+                    "pend_offset_rad_if_hanging_now": hanging_offset(enc, float(pend.mean())),
+                    "cart_offset_m_to_zero_here": centring_offset(enc, float(cart.mean())),
                     "pendulum_at_rest": bool(pend.std() < 2.0),
                 },
             }
@@ -125,36 +117,35 @@ class _Listener:
         return out
 
 
-def _listen(io: FrameIO, lst: _Listener, clock: RealClock, until: float, send: Any = None) -> None:
+def _listen(rig: RigInterface, clock: RealClock, until: float, send: Any = None) -> None:
+    """Read the bus through ``rig`` until ``until`` [s]; with ``send(now)``, a command every 10 ms."""
     next_cmd = clock.now()
     while (now := clock.now()) < until:
         if send is not None and now >= next_cmd:
             send(now)
             next_cmd += 0.01
-        msg = io.recv(min(0.005, max(0.0, until - now)))
-        if msg is not None:
-            lst.take(msg, clock.now())
+        rig.read(now)
+        time.sleep(min(POLL_S, max(0.0, until - clock.now())))
 
 
-def run_check(p: RigParams, args: argparse.Namespace) -> dict[str, Any]:
-    """Listen, report, and (``--motor-test``) pulse the motor; always ends with 0 V / disable."""
+def run_check(p: RigParams, opts: CheckOptions) -> dict[str, Any]:
+    """Listen, report, and (``motor_test``) pulse the motor; always ends with 0 V / disable."""
     codec = default_codec()
     clock = RealClock()
-    filters = id_filters(list(codec.ids.values()))
-    bus = bus_from_args(args, can_filters=filters)
-    io = FrameIO(bus, time_source=clock.now, bus_time_offset=wall_offset(clock.now), accept_ids=filter_ids(filters))
-    lst = _Listener(p)
-    commands = RigInterface(io, codec, p.encoders)  # the controller's own command writer (counter, range)
+    lst = _Listener(p, codec)
+    io = open_frame_io(opts.bus, clock.now, accept=all_ids(codec), backend_stamps=True)
+    # the controller's own hardware interface: its frame classifier, and its command writer (counter, range)
+    rig = RigInterface(io, codec, p.encoders, observer=lst.take)
 
     def command(volts: float, enable: bool) -> None:
-        commands.write(clock.now(), volts, enable)
+        rig.write(clock.now(), volts, enable)
 
     try:
         t0 = clock.now()
-        _listen(io, lst, clock, t0 + args.duration)
-        report = lst.report(clock.now(), args.duration)
-        if args.motor_test:
-            report["motor_test"] = _motor_test(io, lst, clock, p, args, command)
+        _listen(rig, clock, t0 + opts.duration)
+        report = lst.report(clock.now(), opts.duration)
+        if opts.motor_test:
+            report["motor_test"] = _motor_test(rig, lst, clock, p, opts, command)
             if report["motor_test"]["verdict"] != "ok":
                 report["problems"].append(f"motor test: {report['motor_test']['verdict']}")
     finally:
@@ -165,17 +156,17 @@ def run_check(p: RigParams, args: argparse.Namespace) -> dict[str, Any]:
     return report
 
 
-def _motor_test(io: FrameIO, lst: _Listener, clock: RealClock, p: RigParams, args: argparse.Namespace,
+def _motor_test(rig: RigInterface, lst: _Listener, clock: RealClock, p: RigParams, opts: CheckOptions,
                 command: Any) -> dict[str, Any]:
-    if abs(args.volts) > p.driver.v_limit:
-        return {"verdict": f"--volts {args.volts} exceeds the driver limit {p.driver.v_limit} V"}
+    if abs(opts.volts) > p.driver.v_limit:
+        return {"verdict": f"--volts {opts.volts} exceeds the driver limit {p.driver.v_limit} V"}
     enc = p.encoders
-    _listen(io, lst, clock, clock.now() + 0.1, send=lambda now: command(0.0, False))  # re-arm
+    _listen(rig, clock, clock.now() + 0.1, send=lambda now: command(0.0, False))  # re-arm
     if not lst.cart:
         return {"verdict": "no encoder samples: cannot see the cart"}
     before = calibrate(enc, EncoderSample(lst.cart[-1], lst.pend[-1], 0))[1]
-    _listen(io, lst, clock, clock.now() + args.pulse, send=lambda now: command(args.volts, True))
-    _listen(io, lst, clock, clock.now() + 0.3, send=lambda now: command(0.0, False))  # stop, let it coast
+    _listen(rig, clock, clock.now() + opts.pulse, send=lambda now: command(opts.volts, True))
+    _listen(rig, clock, clock.now() + 0.3, send=lambda now: command(0.0, False))  # stop, let it coast
     after = calibrate(enc, EncoderSample(lst.cart[-1], lst.pend[-1], 0))[1]
     moved = after - before
     if abs(moved) < MIN_MOTION_M:
@@ -186,7 +177,7 @@ def _motor_test(io: FrameIO, lst: _Listener, clock: RealClock, p: RigParams, arg
     else:
         verdict = ("reversed: +V moved the cart towards -x; swap the motor leads, or set encoders.cart_sign = "
                    f"{-enc.cart_sign} if the encoder counts the wrong way")
-    return {"volts": args.volts, "pulse_s": args.pulse, "x_before_m": before, "x_after_m": after,
+    return {"volts": opts.volts, "pulse_s": opts.pulse, "x_before_m": before, "x_after_m": after,
             "moved_m": moved, "verdict": verdict}
 
 

@@ -2,33 +2,37 @@
 
 from __future__ import annotations
 
-import argparse
-import math
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import can
 
-from hil.transport.frame_io import FrameIO, bus_from_args, filter_ids, id_filters, wall_offset
-from hil.cli.main import tuning_from_args
-from hil.node.control_node import ControlNode
+from hil.app.outcome import INTERRUPTED_ENDS, controller_outcome, is_balanced
 from hil.control.controller import Controller, Mode, Supervision
 from hil.control.design import Design
-from hil.timing import LoopTiming, Tuning, phase_lock, run_fixed_rate, tuned
-from hil.params import RigParams
-from hil.protocol import default_codec
+from hil.node.control_node import ControlNode
 from hil.node.rig_io import RigInterface
 from hil.node.telemetry import percentiles_us
+from hil.params import RigParams
+from hil.protocol import controller_ids, default_codec
+from hil.timing import LoopTiming, Tuning, phase_lock, run_fixed_rate, tuned
+from hil.transport import BusOptions, open_frame_io
 
-SETTLE_BAND = math.radians(0.5)
 
+@dataclass(frozen=True)
+class RunOptions:
+    """How ``hil run`` runs: the bus, how long [s] (None: until stopped), a CAN trace file, whether to
+    re-arm after stale data or a limit, the loop's tuning, and the phase lead after each encoder frame [s]
+    (None: free-running deadlines)."""
 
-def controller_filters() -> list[dict[str, int]]:
-    """Kernel filters for the IDs the controller takes (its own command ID too: to see foreign senders)."""
-    ids = default_codec().ids
-    return id_filters([ids[n] for n in ("EncoderSample", "DriverStatus", "HeartbeatEncoder", "HeartbeatDriver",
-                                         "MotorCommand")])
+    bus: BusOptions
+    duration: float | None = None
+    trace: str | None = None
+    recover: bool = False
+    tuning: Tuning = field(default_factory=Tuning)
+    lead: float | None = 100e-6
 
 
 def run_summary(node: ControlNode, timing: LoopTiming, wall: float) -> dict[str, Any]:
@@ -38,12 +42,8 @@ def run_summary(node: ControlNode, timing: LoopTiming, wall: float) -> dict[str,
     compute = tel["t_read"] + tel["t_estimate"] + tel["t_control"] + tel["t_write"]
     theta = ctl.estimator.state[0]
     return {
-        "balanced": bool(ctl.mode in (Mode.BALANCING, Mode.STOPPED) and ctl.balance_start is not None
-                         and ctl.reason in ("", "end of run", "SIGINT", "SIGTERM") and abs(theta) < SETTLE_BAND),
-        "final_mode": ctl.mode.name.lower(),
-        "reason": ctl.reason,
-        "faults": [{"t_s": t - (tel["t"][0] if tel["t"].size else 0.0), "reason": why} for t, why in ctl.faults],
-        "recoveries": ctl.recoveries,
+        "balanced": is_balanced(ctl, theta, clean_ends=INTERRUPTED_ENDS),
+        **controller_outcome(ctl, tel["t"][0] if tel["t"].size else 0.0),
         "final_theta_rad": theta,
         "final_x_m": ctl.estimator.state[2],
         "max_abs_voltage_v": float(abs(tel["voltage"]).max()) if tel["voltage"].size else 0.0,
@@ -63,18 +63,14 @@ def run_summary(node: ControlNode, timing: LoopTiming, wall: float) -> dict[str,
     }
 
 
-def run_controller(p: RigParams, design: Design, args: argparse.Namespace, *,
+def run_controller(p: RigParams, design: Design, opts: RunOptions, *,
                    should_stop: Callable[[], bool]) -> tuple[dict[str, Any], ControlNode]:
     """Open the bus, run the control loop until the duration, a fault or ``should_stop``; always safe-stop."""
     codec = default_codec()
-    tuning = tuning_from_args(args) if hasattr(args, "no_tuning") else Tuning()
-    clock = tuning.clock()
-    filters = controller_filters()
-    bus = bus_from_args(args, can_filters=filters)
-    logger = can.Logger(args.trace) if getattr(args, "trace", None) else None
-    io = FrameIO(bus, time_source=clock.now, listener=logger, bus_time_offset=wall_offset(clock.now),
-                 accept_ids=filter_ids(filters))
-    ctl = Controller(design, Supervision.from_params(p), recover=getattr(args, "recover", False))
+    clock = opts.tuning.clock()
+    logger = can.Logger(opts.trace) if opts.trace else None
+    io = open_frame_io(opts.bus, clock.now, accept=controller_ids(codec), backend_stamps=True, listener=logger)
+    ctl = Controller(design, Supervision.from_params(p), recover=opts.recover)
     node = ControlNode(RigInterface(io, codec, p.encoders), ctl)
     period = design.dt
     wall0 = time.perf_counter()
@@ -85,12 +81,10 @@ def run_controller(p: RigParams, design: Design, args: argparse.Namespace, *,
 
     timing = LoopTiming(capacity=0, period=period)
     try:
-        lead = getattr(args, "lead_us", None)
-        lock = None if lead is None or lead < 0 else phase_lock(lambda: node.rig.last_sample_time, period,
-                                                                  lead * 1e-6)
-        with tuned(tuning):
-            timing = run_fixed_rate(clock, period, cycle, duration=args.duration, should_stop=should_stop,
-                                    phase=lock, prealloc=tuning.prealloc)
+        lock = None if opts.lead is None else phase_lock(lambda: node.rig.last_sample_time, period, opts.lead)
+        with tuned(opts.tuning):
+            timing = run_fixed_rate(clock, period, cycle, duration=opts.duration, should_stop=should_stop,
+                                    phase=lock, prealloc=opts.tuning.prealloc)
     finally:
         node.safe_stop(clock.now(), "end of run")
         if logger is not None:

@@ -27,17 +27,17 @@ import numpy as np
 
 from firmware_sim.faults import Fault
 from firmware_sim.rig import Rig, run_realtime
-from hil.transport.frame_io import FrameIO, open_bus, wall_offset
-from hil.node.control_node import ControlNode
+from hil.app.outcome import controller_outcome, is_balanced, settle_time
+from hil.control.angles import wrap_angle
 from hil.control.controller import Controller, Mode, Supervision
 from hil.control.design import Design
-from hil.timing import LoopTiming, RealClock, SimClock, Tuning, run_fixed_rate, tuned
+from hil.node.control_node import ControlNode
+from hil.node.rig_io import DROPPED, RigInterface
+from hil.node.telemetry import percentiles_us
 from hil.params import RigParams
 from hil.protocol import default_codec
-from hil.node.rig_io import DROPPED, RigInterface, wrap_angle
-from hil.node.telemetry import percentiles_us, settle_time
-
-SETTLE_BAND = math.radians(0.5)
+from hil.timing import LoopTiming, RealClock, SimClock, Tuning, run_fixed_rate, tuned
+from hil.transport import BusOptions, FrameIO, open_frame_io
 
 
 @dataclass
@@ -71,10 +71,11 @@ class SimResult:
     summary: dict[str, Any]
 
 
-def _trace_writer(path: str | None, channel: str) -> tuple[Any, Any]:
+def _trace_writer(path: str | None, bus: BusOptions, now: Callable[[], float]) -> tuple[FrameIO | None, Any]:
+    """A listening bus and a python-can logger for ``--trace``; the logger writes the tap's raw frames."""
     if path is None:
         return None, None
-    tap = open_bus("virtual", channel, ignore_config=True)
+    tap = open_frame_io(bus, now)
     return tap, can.Logger(path)
 
 
@@ -84,13 +85,12 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     codec = default_codec()
     channel = f"hil-sim-{uuid.uuid4().hex[:12]}"
     clock = SimClock() if cfg.lockstep else RealClock(spin=cfg.spin)
-    ctl_bus = open_bus("virtual", channel, ignore_config=True)
-    rig_bus = open_bus("virtual", channel, ignore_config=True)
-    tap, logger = _trace_writer(cfg.trace, channel)
-    foreign = open_bus("virtual", channel, ignore_config=True) if cfg.inject is not None else None
-    offset = None if cfg.lockstep else wall_offset(clock.now)
-    ctl_io = FrameIO(ctl_bus, time_source=clock.now, bus_time_offset=offset)
-    rig_io = FrameIO(rig_bus, time_source=clock.now, bus_time_offset=offset)
+    bus = BusOptions.virtual(channel)
+    # in real time both sides use the bus's own receive stamps (a frame's age is then real)
+    ctl_io = open_frame_io(bus, clock.now, backend_stamps=not cfg.lockstep)
+    rig_io = open_frame_io(bus, clock.now, backend_stamps=not cfg.lockstep)
+    tap, logger = _trace_writer(cfg.trace, bus, clock.now)
+    foreign = open_frame_io(bus, clock.now) if cfg.inject is not None else None
     t0 = clock.now()
     rig = Rig(p, rig_io, codec=codec, theta0=cfg.theta0, x0=cfg.x0, disturbance_std=cfg.disturbance,
               seed=cfg.seed, t0=t0, faults=cfg.faults, hold=cfg.hold)
@@ -111,14 +111,14 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                 rig.advance_to(t)
                 if foreign is not None:
                     for msg in cfg.inject(k, t):
-                        foreign.send(msg)
+                        foreign.send_message(msg)
                     rig.poll(t)
                 node.cycle(t, period)
                 rig.poll(t)  # the command acts from now
                 truth.append(rig.plant.s.mech)
                 applied.append(rig.driver.output(rig.plant.s.at_stop))
                 if tap is not None:
-                    while (m := tap.recv(0)) is not None:
+                    while (m := tap.bus.recv(0)) is not None:
                         m.timestamp = t
                         logger.on_message_received(m)
                 return True
@@ -130,7 +130,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             # where on two the rig could freeze alone and the controller would rightly see stale data.
             one_core = cfg.single_core and hasattr(os, "sched_getaffinity")
             pin = Tuning(cpus=(max(os.sched_getaffinity(0)),)) if one_core else Tuning()
-            notifier = can.Notifier(tap, [logger]) if tap is not None else None
+            notifier = can.Notifier(tap.bus, [logger]) if tap is not None else None
 
             def cycle(k: int, t: float) -> bool:
                 node.cycle(clock.now(), period)
@@ -154,14 +154,14 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
         if logger is not None:
             # what the tap still holds: in lock-step everything since the last cycle, in real time what
             # came after the notifier's last read (a safe-stop frame at the very end)
-            while tap is not None and (m := tap.recv(0)) is not None:
+            while tap is not None and (m := tap.bus.recv(0)) is not None:
                 if cfg.lockstep:
                     m.timestamp = clock.now()
                 logger.on_message_received(m)
             logger.stop()
-        for b in (ctl_bus, rig_bus, tap, foreign):
-            if b is not None:
-                b.shutdown()
+        for io in (ctl_io, rig_io, tap, foreign):
+            if io is not None:
+                io.shutdown()
     wall = time.perf_counter() - wall0
     summary = summarize(node, rig, timing, sim_seconds=timing.cycles * period, wall_seconds=wall, rate=cfg.rate)
     return SimResult(node=node, rig=rig, timing=timing, summary=summary)
@@ -224,12 +224,7 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
     has_truth = "theta_true" in tel
     theta = np.array([wrap_angle(v) for v in tel["theta_true"]]) if has_truth else tel["theta_est"]
     x = tel["x_true"] if has_truth else tel["x_est"]
-    ctl = node.ctl
-    balanced_mode = ctl.mode in (Mode.BALANCING, Mode.STOPPED) and ctl.reason in ("", "end of run") and \
-        (ctl.recoveries > 0 or not ctl.faults)
     final_theta = float(theta[-1]) if theta.size else math.nan
-    balanced = bool(balanced_mode and ctl.balance_start is not None and abs(final_theta) < SETTLE_BAND
-                    and rig.plant.s.impacts == 0)
     compute = tel["t_read"] + tel["t_estimate"] + tel["t_control"] + tel["t_write"]
     bal = tel["mode"] == int(Mode.BALANCING)
     est_err: dict[str, float] = {}
@@ -237,11 +232,13 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
         for name in ("theta", "theta_dot", "x", "x_dot"):
             err = tel[f"{name}_est"][bal] - tel[f"{name}_true"][bal]
             est_err[name] = float(np.sqrt(np.mean(err**2)))
-    settle = settle_time(t, theta, SETTLE_BAND)
+    settle = settle_time(t, theta)
+    t0 = tel["t"][0] if tel["t"].size else 0.0
+    ctl = controller_outcome(node.ctl, t0)
     return {
-        "balanced": balanced,
-        "final_mode": ctl.mode.name.lower(),
-        "reason": ctl.reason,
+        "balanced": is_balanced(node.ctl, final_theta, end_stop_impacts=rig.plant.s.impacts),
+        "final_mode": ctl["final_mode"],
+        "reason": ctl["reason"],
         "settle_time_s": settle,
         "max_abs_theta_rad": float(np.max(np.abs(theta))) if theta.size else math.nan,
         "max_abs_x_m": float(np.max(np.abs(x))) if x.size else math.nan,
@@ -250,8 +247,8 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
         "max_abs_voltage_v": float(np.max(np.abs(tel["voltage"]))) if tel["voltage"].size else 0.0,
         "voltage_limit_v": node.ctl.sup.v_limit,
         "end_stop_impacts": rig.plant.s.impacts,
-        "faults": [{"t_s": ft - (tel["t"][0] if tel["t"].size else 0.0), "reason": why} for ft, why in ctl.faults],
-        "recoveries": ctl.recoveries,
+        "faults": ctl["faults"],
+        "recoveries": ctl["recoveries"],
         "host_stalls": {"count": len(rig.stalls), "max_s": max(rig.stalls, default=0.0)},
         "cycles": timing.cycles,
         "rate_hz": rate,

@@ -17,15 +17,16 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from hil.control.design import Design
 from hil.control.estimator import StateEstimator
+from hil.control.interfaces import Command, Reading
 from hil.control.monitor import InnovationMonitor, SampleGate
 from hil.params import RigParams
-from hil.node.rig_io import Reading
 
 
 class Mode(enum.IntEnum):
@@ -36,15 +37,6 @@ class Mode(enum.IntEnum):
     BALANCING = 3
     STOPPED = 4
     FAULT = 5
-
-
-@dataclass(slots=True)
-class Command:
-    """What to write this cycle: voltage [V], enable, the counter of the sample it answers."""
-
-    voltage: float
-    enable: bool
-    sample_ref: int = 0
 
 
 @dataclass(frozen=True)
@@ -125,6 +117,7 @@ class Controller:
         self._last_t: float | None = None  # the last cycle's time (catch_up)
         self._prev_cycle_t: float | None = None  # the last cycle's time (supervise)
         self._resync = False  # set by catch_up: take the next sample without the innovation gate
+        self.stage_times = (0.0, 0.0)  # the last timed update's (estimate + supervise, control + predict) [s]
 
     # -- transitions -----------------------------------------------------------------------------
     def arm(self) -> None:
@@ -316,10 +309,24 @@ class Controller:
             self._resync = True
         return max(0, steps)
 
-    def update(self, t: float, dt: float, r: Reading) -> Command:
-        """The whole cycle at time t [s] with period dt [s]: estimate, supervise, control, predict."""
-        self.estimate(r, t)
+    def update(self, t: float, dt: float, r: Reading, *, read_time: float = 0.0,
+               timer: Callable[[], float] | None = None) -> Command:
+        """The whole cycle at time ``t`` [s] with period ``dt`` [s] on what the hardware interface read.
+
+        Predict through periods a late cycle missed, estimate (the sample's age is taken at ``t +
+        read_time``, the moment the read ended), supervise, control, and predict with the command. With
+        ``timer`` (a CPU clock [s]) the two stages' durations are kept in ``stage_times`` (estimate and
+        supervise; control and predict). This is the one cycle: production and tests both run it.
+        """
+        if timer is not None:
+            c0 = timer()
+        self.catch_up(t, dt)
+        self.estimate(r, t + read_time)
         self.supervise(t, r)
+        if timer is not None:
+            c1 = timer()
         cmd = self.control()
         self.finish()
+        if timer is not None:
+            self.stage_times = (c1 - c0, timer() - c1)
         return cmd

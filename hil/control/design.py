@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.errors import DesignError
 from hil.control.model import STATE_NAMES, LinearModel, drive_equivalent, force_model, linear_model
+from hil.errors import DesignError
 from hil.params import RigParams
 
 

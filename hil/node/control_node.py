@@ -10,9 +10,9 @@ import time
 from collections.abc import Callable
 
 from hil.control.controller import Controller, Mode
-from hil.protocol import Heartbeat, NodeState
 from hil.node.rig_io import RigInterface
 from hil.node.telemetry import Telemetry
+from hil.protocol import Heartbeat, NodeState
 
 _NODE_STATE = {Mode.IDLE: NodeState.IDLE, Mode.ARMED: NodeState.ARMED, Mode.BALANCING: NodeState.ACTIVE,
                Mode.STOPPED: NodeState.STOPPED, Mode.FAULT: NodeState.FAULT}
@@ -31,7 +31,6 @@ class ControlNode:
         self._hb_counter = 0
         self.timer = timer
         self.record = record
-        self.last_reading = None
 
     def cycle(self, t: float, dt: float) -> Mode:
         """Read the bus, estimate and supervise, compute the command, write it; returns the mode."""
@@ -40,16 +39,11 @@ class ControlNode:
         r = self.rig.read(t)
         c1 = timer()
         ctl = self.ctl
-        ctl.catch_up(t, dt)
-        ctl.estimate(r, t + (c1 - c0))
-        ctl.supervise(t, r)
-        c2 = timer()
-        cmd = ctl.control()
-        ctl.finish()
+        cmd = ctl.update(t, dt, r, read_time=c1 - c0, timer=timer)
+        t_estimate, t_control = ctl.stage_times
         c3 = timer()
         self.rig.write(t, cmd.voltage, cmd.enable, cmd.sample_ref)
         c4 = timer()
-        self.last_reading = r
         if self._next_heartbeat is None or t >= self._next_heartbeat:
             self.rig.send_heartbeat(Heartbeat("hil", _NODE_STATE[ctl.mode], self._hb_counter))
             self._hb_counter = (self._hb_counter + 1) % 256
@@ -61,7 +55,7 @@ class ControlNode:
             self.telemetry.append((
                 t, int(ctl.mode), r.theta if r.sample else float("nan"), r.x if r.sample else float("nan"),
                 est[0], est[1], est[2], est[3], cmd.voltage, float(cmd.enable),
-                r.sample.counter if r.sample else -1, age, c1 - c0, c2 - c1, c3 - c2, c4 - c3,
+                r.sample.counter if r.sample else -1, age, c1 - c0, t_estimate, t_control, c4 - c3,
             ))
         return ctl.mode
 

@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
+from collections.abc import Callable
+from typing import Any
 
-from hil.transport.frame_io import FrameIO, describe_error_frame
+from hil.control.angles import wrap_angle
+from hil.control.interfaces import Reading
 from hil.params import Encoders
 from hil.protocol import (
     DROP_REASONS,
@@ -26,14 +28,20 @@ from hil.protocol import (
     RollingCounter,
     next_counter,
 )
+from hil.transport import FrameIO, describe_error_frame
 
 # The ``rx`` keys of frames the controller dropped: the codec's reasons and the counter and command checks.
 DROPPED = (*DROP_REASONS, "stale_sample", "counter_jump", "foreign_command")
 
 
-def wrap_angle(theta: float) -> float:
-    """theta [rad] wrapped into [-pi, pi)."""
-    return theta - 2.0 * math.pi * math.floor((theta + math.pi) / (2.0 * math.pi))
+def _angle(enc: Encoders, pend_count: float) -> float:
+    """The pendulum angle [rad] of a count, before the offset: the count's centre, signed."""
+    return enc.pend_sign * (pend_count + 0.5) * enc.pend_rad_per_count
+
+
+def _position(enc: Encoders, cart_count: float) -> float:
+    """The cart position [m] of a count, before the offset: the count's centre, signed."""
+    return enc.cart_sign * (cart_count + 0.5) * enc.cart_m_per_count
 
 
 def calibrate(enc: Encoders, sample: EncoderSample) -> tuple[float, float]:
@@ -43,38 +51,30 @@ def calibrate(enc: Encoders, sample: EncoderSample) -> tuple[float, float]:
     reading (taking n itself biases every reading by half a count, which an LQR turns into a standing
     cart offset of K_theta / K_x times that bias).
     """
-    x = enc.cart_sign * (sample.cart_count + 0.5) * enc.cart_m_per_count + enc.cart_offset_m
-    theta = enc.pend_sign * (sample.pend_count + 0.5) * enc.pend_rad_per_count + enc.pend_offset_rad
+    x = _position(enc, sample.cart_count) + enc.cart_offset_m
+    theta = _angle(enc, sample.pend_count) + enc.pend_offset_rad
     return wrap_angle(theta), x
 
 
-@dataclass(slots=True)
-class Reading:
-    """What one ``read`` found. Times [s] are on the loop's clock; angles [rad]; lengths [m]."""
+def hanging_offset(enc: Encoders, pend_count: float) -> float:
+    """The ``pend_offset_rad`` [rad] that makes a pendulum hanging at ``pend_count`` (a mean) read pi."""
+    return math.remainder(math.pi - _angle(enc, pend_count), 2 * math.pi)
 
-    sample: EncoderSample | None = None
-    theta: float = 0.0
-    x: float = 0.0
-    sample_time: float | None = None
-    last_sample_time: float | None = None
-    samples_new: int = 0
-    samples_lost: int = 0
-    status: DriverStatus | None = None
-    status_time: float | None = None
-    foreign_commands: int = 0
-    bus_errors: int = 0
-    bus_off: bool = False
-    bus_error_text: str = ""
-    tx_failures_in_row: int = 0
-    tx_error_text: str = ""
-    heartbeats: dict[str, float] | None = None
+
+def centring_offset(enc: Encoders, cart_count: float) -> float:
+    """The ``cart_offset_m`` [m] that makes a cart at ``cart_count`` (a mean) read 0."""
+    return -_position(enc, cart_count)
 
 
 class RigInterface:
     """The bus side of the controller: decode, check counters, calibrate; encode and send commands."""
 
-    def __init__(self, io: FrameIO, codec: Codec, enc: Encoders, *, max_sample_gap: int = 10) -> None:
+    def __init__(self, io: FrameIO, codec: Codec, enc: Encoders, *, max_sample_gap: int = 10,
+                 observer: Callable[[str, Any, float], None] | None = None) -> None:
         self.io, self.codec, self.enc = io, codec, enc
+        # sees every frame read, decoded or not: (message name or drop reason, record or None, stamp [s])
+        self.observer = observer
+        self._names = {v: k for k, v in codec.ids.items()}
         self.sample_counter = RollingCounter(bits=8, max_gap=max_sample_gap, follow_jumps=True)
         self.command_counter = 0
         self.rx: Counter[str] = Counter()
@@ -92,6 +92,8 @@ class RigInterface:
         r = Reading()
         while (frame := self.io.recv(0.0)) is not None:
             rec, reason = self.codec.classify(frame)
+            if self.observer is not None:
+                self.observer(reason if rec is None else self._names[frame.arbitration_id], rec, frame.timestamp)
             if rec is None:
                 self.rx[reason] += 1
                 if reason == "error_frame":

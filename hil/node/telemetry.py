@@ -75,16 +75,3 @@ def percentiles_us(values: np.ndarray | list[float]) -> dict[str, float]:
     q = np.percentile(v, [50, 90, 99, 99.9]) * 1e6
     return {"p50": float(q[0]), "p90": float(q[1]), "p99": float(q[2]), "p99.9": float(q[3]),
             "max": float(v.max() * 1e6)}
-
-
-def settle_time(t: np.ndarray, theta: np.ndarray, band: float) -> float | None:
-    """First time [s] after which |theta| stays within ``band`` [rad] to the end; None if never."""
-    if t.size == 0:
-        return None
-    outside = np.nonzero(np.abs(theta) >= band)[0]
-    if outside.size == 0:
-        return float(t[0])
-    last = outside[-1]
-    if last + 1 >= t.size:
-        return None
-    return float(t[last + 1])

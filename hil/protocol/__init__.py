@@ -1,4 +1,4 @@
-"""The CAN protocol: the DBC both sides load, and the typed codec around it."""
+"""The CAN protocol: the DBC both sides load, the typed codec around it, counters, and the IDs each side takes."""
 
 from hil.protocol.codec import (
     DROP_REASONS,
@@ -13,6 +13,7 @@ from hil.protocol.codec import (
     default_codec,
 )
 from hil.protocol.counters import RollingCounter, next_counter
+from hil.protocol.ids import all_ids, controller_ids, rig_ids
 
 __all__ = [
     "DROP_REASONS",
@@ -24,7 +25,10 @@ __all__ = [
     "NodeState",
     "Record",
     "RollingCounter",
+    "all_ids",
+    "controller_ids",
     "crc8_sae_j1850",
     "default_codec",
     "next_counter",
+    "rig_ids",
 ]

@@ -243,6 +243,20 @@ class Codec:
         """The DBC's cycle time of a message [s] (GenMsgCycleTime)."""
         return (self._by_name[message_name].message.cycle_time or 0) / 1000.0
 
+    def signal_limits(self, message_name: str, signal_name: str) -> tuple[float, float]:
+        """(minimum, maximum) of a signal in physical units, as the DBC defines them."""
+        sig = self._by_name[message_name].message.get_signal_by_name(signal_name)
+        return float(sig.minimum), float(sig.maximum)
+
+    def signal_bits(self, message_name: str, signal_name: str) -> int:
+        """The width of a signal in bits, as the DBC defines it."""
+        return int(self._by_name[message_name].message.get_signal_by_name(signal_name).length)
+
+    def received_by(self, *nodes: str) -> frozenset[int]:
+        """The IDs of the messages any of ``nodes`` (DBC node names) receives, by the DBC's signal receivers."""
+        return frozenset(mc.frame_id for mc in self._by_name.values()
+                         if any(set(nodes) & set(sig.receivers) for sig in mc.message.signals))
+
     @property
     def ids(self) -> dict[str, int]:
         """Message name -> arbitration ID, for every message of the protocol."""

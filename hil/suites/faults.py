@@ -18,9 +18,9 @@ import can
 import numpy as np
 
 from firmware_sim.faults import parse_fault
+from hil.app.sim import SimConfig, SimResult, run_sim
 from hil.control.design import Design
 from hil.params import RigParams
-from hil.app.sim import SimConfig, SimResult, run_sim
 
 FAULT_AT = 2.0  # s: every fault starts here, after the catch has settled
 

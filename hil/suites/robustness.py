@@ -38,10 +38,11 @@ from typing import Any
 
 from firmware_sim.faults import parse_fault
 from hil import params as params_mod
+from hil.app.outcome import why_not_balanced
+from hil.app.sim import SimConfig, run_sim
 from hil.control.design import Design, make_design
 from hil.errors import HilError
 from hil.params import RigParams
-from hil.app.sim import SimConfig, run_sim
 
 DURATION = 5.0  # s per run: the catch settles within 3 s, then at least 2 s of balance
 SEED = 1
@@ -155,17 +156,6 @@ def scaled_rig(p: RigParams, param: str, factor: float) -> RigParams:
     elif param == "l":
         values["J"] = cp.J * factor**2
     return params_mod.override(p, [f"cartpole.{k}={v!r}" for k, v in values.items()])
-
-
-def why_not_balanced(s: dict[str, Any], *, caught: bool) -> str:
-    """Why a run (its summary; ``caught``: balancing ever started) does not count as balanced, in words."""
-    if s["final_mode"] == "fault":
-        return f"safe stop: {s['reason']}"
-    if s["end_stop_impacts"]:
-        return f"{s['end_stop_impacts']} end-stop impacts"
-    if not caught:
-        return "never caught"
-    return f"not settled: |theta| = {math.degrees(abs(s['final_theta_rad'])):.2f} deg > 0.5 deg at the end"
 
 
 @dataclass
@@ -285,25 +275,25 @@ def markdown(result: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python3 -m hil.suites.robustness [--json] [--params P] [--seed N] [--duration S]``.
+    """``python3 -m hil.suites.robustness [--json] [--params P] [--set K=V] [--seed N] [--duration S]``.
 
     Exit 0 when every required point holds, 1 when one does not, 2 on a usage or parameter error.
     """
-    from hil.cli.main import _Parser, _positive
+    from hil.cli.args import EXIT_USAGE, Parser, add_params_arguments, params_from_args, positive
 
-    ap = _Parser(prog="python3 -m hil.suites.robustness",
-                 description="Sweep encoder loss, delay and model mismatch to where the balance breaks.")
-    ap.add_argument("--params", default="default", metavar="PRESET|FILE", help="nominal rig parameters")
+    ap = Parser(prog="python3 -m hil.suites.robustness",
+                description="Sweep encoder loss, delay and model mismatch to where the balance breaks.")
+    add_params_arguments(ap, help_text="nominal rig parameters")
     ap.add_argument("--seed", type=int, default=SEED, help="random seed of the faults (default 1)")
-    ap.add_argument("--duration", type=_positive, default=DURATION, help="simulated seconds per run (default 5)")
+    ap.add_argument("--duration", type=positive, default=DURATION, help="simulated seconds per run (default 5)")
     ap.add_argument("--json", action="store_true", help="machine-readable result")
     args = ap.parse_args(argv)
     try:
-        p = params_mod.load(args.params)
+        p = params_from_args(args)
         result = sweep_all(p, duration=args.duration, seed=args.seed)
     except HilError as err:
         print(f"hil.suites.robustness: error: {err}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     if args.json:
         print(json.dumps(result, indent=2, default=str))
     else:

@@ -25,8 +25,8 @@ from socketcan_harness import (
 )
 
 from hil import params as params_mod
-from hil.protocol import NodeState
 from hil.node.rig_io import calibrate
+from hil.protocol import NodeState
 
 pytestmark = pytest.mark.socketcan
 IN_VM = os.environ.get("PENDULUM_HIL_IN_VM") == "1"

@@ -70,21 +70,11 @@ def setup_netns_loopback() -> None:
         subprocess.run(cmd, check=True, capture_output=True)
 
 
-def _tuning(case: dict[str, Any]) -> Any:
-    from hil.timing import Tuning
-
-    t = dict(case["tuning"])
-    t["cpus"] = tuple(t["cpus"]) if t.get("cpus") is not None else None
-    return Tuning(**t)
-
-
 def _make_parts(case: dict[str, Any]) -> tuple[Any, Any]:
     from hil import params as params_mod
     from hil.control.design import make_design
 
-    p = params_mod.load(case["params"])
-    overrides = [*case["overrides"], f"encoders.rate={case['rate']}"]
-    p = params_mod.override(p, overrides)
+    p = params_mod.load(case["params"], [*case["overrides"], f"encoders.rate={case['rate']}"])
     return p, make_design(p, kind="voltage", rate=case["rate"])
 
 
@@ -107,7 +97,7 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
     from hil.suites.bench.report import case_figures
 
     c = {**default_case(), **case}
-    tuning = _tuning(c)
+    tuning = Tuning.from_dict(c["tuning"])
     period = 1.0 / c["rate"]
     duration = c["cycles"] * period if c["cycles"] else c["duration"]
     notes: list[str] = []
@@ -142,49 +132,44 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
 
 def _run_inproc(c: dict[str, Any], tuning: Any, period: float, duration: float, notes: list[str],
                 start_cyc: Callable[[], Any], bus_load_thread: Callable[..., Any]) -> dict[str, Any]:
-    from firmware_sim.cli import rig_filters
     from firmware_sim.rig import Rig
-    from hil.transport.records import FrameRecorder, StampingBus, realtime_offset
-    from hil.transport.frame_io import FrameIO, open_bus
-    from hil.node.control_node import ControlNode
-    from hil.control.controller import Controller, Supervision
-    from hil.timing import run_fixed_rate, tuned
-    from hil.protocol import default_codec
-    from hil.node.rig_io import RigInterface
-    from hil.app.run import controller_filters
     from hil.app.sim import rig_in_thread
+    from hil.control.controller import Controller, Supervision
+    from hil.node.control_node import ControlNode
+    from hil.node.rig_io import RigInterface
+    from hil.protocol import controller_ids, default_codec, rig_ids
+    from hil.timing import run_fixed_rate, tuned
+    from hil.transport import BusOptions, open_frame_io
+    from hil.transport.records import FrameRecorder
 
     p, design = _make_parts(c)
     codec = default_codec()
-    channel = f"hil-bench-{uuid.uuid4().hex[:12]}"
-    ctl_ids = {f["can_id"] for f in controller_filters()}
-    raw_ctl = open_bus("virtual", channel, ignore_config=True)
-    ctl_bus = StampingBus(raw_ctl, offset=realtime_offset(), accept=ctl_ids)
-    ctl_bus.encoder_id = codec.frame_id("EncoderSample")
-    rig_bus = open_bus("virtual", channel, ignore_config=True, can_filters=rig_filters())
-    load_bus = open_bus("virtual", channel, ignore_config=True) if "bus" in c["scenario"] else None
+    bus = BusOptions.virtual(f"hil-bench-{uuid.uuid4().hex[:12]}")
     with tuned(tuning):
         clock = tuning.clock()
-        ctl_rec, rig_rec = FrameRecorder(ctl_bus), FrameRecorder()
-        ctl_io = FrameIO(ctl_bus, time_source=clock.now, listener=ctl_rec)  # type: ignore[arg-type]
-        rig_io = FrameIO(rig_bus, time_source=clock.now, listener=rig_rec)
+        ctl_rec, rig_rec = FrameRecorder(), FrameRecorder()
+        ctl_io = open_frame_io(bus, clock.now, accept=controller_ids(codec), keep_backend_time=True,
+                               arrival_id=codec.frame_id("EncoderSample"), listener=ctl_rec)
+        ctl_rec.backend = ctl_io
+        rig_io = open_frame_io(bus, clock.now, accept=rig_ids(codec), listener=rig_rec)
+        load_io = open_frame_io(bus, clock.now) if "bus" in c["scenario"] else None
         rig = Rig(p, rig_io, codec=codec, theta0=c["theta0"], t0=clock.now())
         node = ControlNode(RigInterface(ctl_io, codec, p.encoders), Controller(design, Supervision.from_params(p)))
         load = None
         try:
             with rig_in_thread(rig, clock, node):
-                load = bus_load_thread(load_bus, c["bus_load_pct"], bitrate=c["bitrate"]) if load_bus else None
-                _wait_for(lambda: ctl_bus.last_encoder_arrival is not None, 2.0,
+                load = bus_load_thread(load_io, c["bus_load_pct"], bitrate=c["bitrate"]) if load_io else None
+                _wait_for(lambda: ctl_io.last_arrival is not None, 2.0,
                           lambda: node.rig.read(clock.now()))
                 cyc = start_cyc()
-                timing = _control_loop(c, clock, node, period, duration, ctl_bus, run_fixed_rate)
+                timing = _control_loop(c, clock, node, period, duration, ctl_io, run_fixed_rate)
         finally:
             if load is not None:
                 load[1].set()
                 load[0].join(timeout=2.0)
-            for b in (ctl_bus, rig_bus, load_bus):
-                if b is not None:
-                    b.shutdown()
+            for io in (ctl_io, rig_io, load_io):
+                if io is not None:
+                    io.shutdown()
     return {"timing": timing, "telemetry": node.telemetry.array(), "ctl": ctl_rec.records(),
             "rig": rig_rec.records(), "rig_stalls": list(rig.stalls), "cyclictest_proc": cyc,
             "bus_load": load[2] if load else None, "controller_rx": dict(node.rig.rx),
@@ -202,7 +187,7 @@ def _wait_for(done: Callable[[], bool], timeout: float, poll: Callable[[], Any])
     return False
 
 
-def _control_loop(c: dict[str, Any], clock: Any, node: Any, period: float, duration: float, ctl_bus: Any,
+def _control_loop(c: dict[str, Any], clock: Any, node: Any, period: float, duration: float, ctl_io: Any,
                   run_fixed_rate: Callable[..., Any]) -> Any:
     """The controller's loop as ``hil run`` has it, phase-locked; optionally slowed on purpose (tests)."""
     slow_every, slow = int(c["slow_every"]), float(c["slow_periods"]) * period
@@ -213,33 +198,21 @@ def _control_loop(c: dict[str, Any], clock: Any, node: Any, period: float, durat
             time.sleep(slow)
         return True
 
-    lock = phase_lock(lambda: ctl_bus.last_encoder_arrival, period, c["lead_us"] * 1e-6)
+    lock = phase_lock(lambda: ctl_io.last_arrival, period, c["lead_us"] * 1e-6)
     n = math.ceil(duration / period)
     return run_fixed_rate(clock, period, cycle, cycles=n, t0=clock.now() + 0.01, phase=lock,
                           prealloc=bool(c["tuning"].get("prealloc")))
 
 
-def _tuning_args(tuning: Any) -> list[str]:
-    out = []
-    if tuning.timer_slack_ns is not None:
-        out += ["--timer-slack-ns", str(tuning.timer_slack_ns)]
-    if tuning.fifo_priority is not None:
-        out += ["--fifo", str(tuning.fifo_priority)]
-    if tuning.cpus:
-        out += ["--cpu", ",".join(map(str, tuning.cpus))]
-    return out
-
-
 def _run_twoproc(c: dict[str, Any], tuning: Any, period: float, duration: float, notes: list[str],
                  start_cyc: Callable[[], Any], bus_load_thread: Callable[..., Any]) -> dict[str, Any]:
-    from hil.transport.records import FrameRecorder, StampingBus, load_records, realtime_offset
-    from hil.transport.frame_io import FrameIO, open_bus
-    from hil.node.control_node import ControlNode
     from hil.control.controller import Controller, Supervision
-    from hil.timing import run_fixed_rate, tuned
-    from hil.protocol import default_codec
+    from hil.node.control_node import ControlNode
     from hil.node.rig_io import RigInterface
-    from hil.app.run import controller_filters
+    from hil.protocol import controller_ids, default_codec
+    from hil.timing import run_fixed_rate, tuned
+    from hil.transport import BusOptions, open_frame_io
+    from hil.transport.records import FrameRecorder, load_records
 
     interface = c["interface"] or "udp_multicast"
     channel = c["channel"] or DEFAULT_CHANNEL
@@ -253,27 +226,27 @@ def _run_twoproc(c: dict[str, Any], tuning: Any, period: float, duration: float,
     overrides = [a for o in [*c["overrides"], f"encoders.rate={c['rate']}"] for a in ("--set", o)]
     rig_cmd = [sys.executable, "-m", "firmware_sim.cli", *bus_args, "--params", c["params"], *overrides,
                "--theta0", str(c["theta0"]), "--duration", str(duration + 8.0), "--frame-log", rig_log, "--json",
-               *_tuning_args(tuning)]
+               *tuning.thread_argv()]
     rig_proc = subprocess.Popen(rig_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     load_proc = None
     if "bus" in c["scenario"]:
         load_proc = subprocess.Popen([sys.executable, "-m", "hil.suites.bench.load", *bus_args, "--percent",
                                       str(c["bus_load_pct"]), "--line-bitrate", str(c["bitrate"])],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    ctl_ids = {f["can_id"] for f in controller_filters()}
-    offset = realtime_offset() if interface in ("udp_multicast", "socketcan") else 0.0
-    raw = open_bus(interface, channel, ignore_config=True)
-    ctl_bus = StampingBus(raw, offset=offset, accept=ctl_ids, drop_echo=interface == "udp_multicast")
-    ctl_bus.encoder_id = codec.frame_id("EncoderSample")
     cyc = None
+    ctl_rec = FrameRecorder()
+    ctl_io = None
     rig_out: dict[str, Any] = {}
     try:
         with tuned(tuning):
             clock = tuning.clock()
-            ctl_rec = FrameRecorder(ctl_bus)
-            io = FrameIO(ctl_bus, time_source=clock.now, listener=ctl_rec)  # type: ignore[arg-type]
-            node = ControlNode(RigInterface(io, codec, p.encoders), Controller(design, Supervision.from_params(p)))
-            started = _wait_for(lambda: ctl_bus.last_encoder_arrival is not None, 20.0,
+            ctl_io = open_frame_io(BusOptions(interface=interface, channel=channel, ignore_config=True), clock.now,
+                                   accept=controller_ids(codec), keep_backend_time=True,
+                                   arrival_id=codec.frame_id("EncoderSample"), listener=ctl_rec)
+            ctl_rec.backend = ctl_io
+            node = ControlNode(RigInterface(ctl_io, codec, p.encoders),
+                               Controller(design, Supervision.from_params(p)))
+            started = _wait_for(lambda: ctl_io.last_arrival is not None, 20.0,
                                 lambda: node.rig.read(clock.now()))
             if not started:
                 raise RuntimeError("the rig process sent no encoder frame within 20 s")
@@ -281,7 +254,7 @@ def _run_twoproc(c: dict[str, Any], tuning: Any, period: float, duration: float,
             node.rig.read(clock.now())
             cyc = start_cyc()
             try:
-                timing = _control_loop(c, clock, node, period, duration, ctl_bus, run_fixed_rate)
+                timing = _control_loop(c, clock, node, period, duration, ctl_io, run_fixed_rate)
             finally:
                 node.safe_stop(clock.now(), "end of run")
     finally:
@@ -300,12 +273,13 @@ def _run_twoproc(c: dict[str, Any], tuning: Any, period: float, duration: float,
                         rig_out = json.loads(out)
                     except ValueError:
                         notes.append(f"firmware-sim output unreadable: {err.strip()[-300:]}")
-        ctl_bus.shutdown()
+        if ctl_io is not None:
+            ctl_io.shutdown()
     rig_records = load_records(rig_log) if os.path.exists(rig_log) else []
     return {"timing": timing, "telemetry": node.telemetry.array(), "ctl": ctl_rec.records(), "rig": rig_records,
             "rig_stalls": [], "rig_summary": rig_out, "cyclictest_proc": cyc, "controller_rx": dict(node.rig.rx),
             "final_mode": node.ctl.mode.name.lower(), "reason": node.ctl.reason,
-            "echo_dropped": ctl_bus.dropped["echo"]}
+            "echo_dropped": ctl_io.stats["rx_own_echo"]}
 
 
 def main(argv: list[str] | None = None) -> int:

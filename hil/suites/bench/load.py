@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import argparse
 import multiprocessing as mp
 import os
 import random
@@ -105,9 +104,9 @@ def load_frame_rate(percent: float, bitrate: float, frames: list[tuple[int, byte
     return percent / 100.0 * bitrate / mean_bits
 
 
-def run_bus_load(bus: Any, percent: float, *, bitrate: float = 1e6, tick: float = 0.0005,
+def run_bus_load(io: Any, percent: float, *, bitrate: float = 1e6, tick: float = 0.0005,
                  stop: threading.Event | None = None, duration: float | None = None) -> dict[str, Any]:
-    """Send load frames on ``bus`` (a python-can bus) until ``stop`` or ``duration`` [s]; returns counts.
+    """Send load frames on ``io`` (a :class:`hil.transport.FrameIO`) until ``stop`` or ``duration`` [s]; returns counts.
 
     Frames go out in small bursts every ``tick`` [s] on absolute deadlines (no drift), the burst
     size carrying the fraction over (the average rate is exact).
@@ -130,22 +129,21 @@ def run_bus_load(bus: Any, percent: float, *, bitrate: float = 1e6, tick: float 
         owed += rate * tick
         while owed >= 1.0:
             owed -= 1.0
-            try:
-                bus.send(msgs[k % len(msgs)], timeout=0.001)
+            if io.send_message(msgs[k % len(msgs)]):
                 sent += 1
-            except Exception:  # a full queue or a refusing backend: count, keep the pace
+            else:  # a full queue or a refusing backend: count, keep the pace
                 failed += 1
             k += 1
     return {"percent": percent, "frames_per_s": rate, "sent": sent, "failed": failed,
             "seconds": time.perf_counter() - t0}
 
 
-def bus_load_thread(bus: Any, percent: float, *, bitrate: float = 1e6) -> tuple[threading.Thread, threading.Event,
+def bus_load_thread(io: Any, percent: float, *, bitrate: float = 1e6) -> tuple[threading.Thread, threading.Event,
                                                                                   dict[str, Any]]:
     """Start :func:`run_bus_load` in a daemon thread; returns (thread, stop event, result dict)."""
     stop = threading.Event()
     result: dict[str, Any] = {}
-    th = threading.Thread(target=lambda: result.update(run_bus_load(bus, percent, bitrate=bitrate, stop=stop)),
+    th = threading.Thread(target=lambda: result.update(run_bus_load(io, percent, bitrate=bitrate, stop=stop)),
                           daemon=True, name="bus-load")
     th.start()
     return th, stop, result
@@ -153,9 +151,12 @@ def bus_load_thread(bus: Any, percent: float, *, bitrate: float = 1e6) -> tuple[
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m hil.suites.bench.load``: the bus load sender as a process of its own (two-process runs)."""
-    from hil.transport.frame_io import add_bus_arguments, bus_from_args
+    import time as time_mod
 
-    ap = argparse.ArgumentParser(prog="hil-bench-load", description="background CAN load sender")
+    from hil.cli.args import Parser, add_bus_arguments, bus_options_from_args
+    from hil.transport import open_frame_io
+
+    ap = Parser(prog="hil-bench-load", description="background CAN load sender")
     add_bus_arguments(ap)
     ap.add_argument("--percent", type=float, required=True, help="share of the bitrate [%%]")
     ap.add_argument("--line-bitrate", type=float, default=1e6, help="bitrate the share refers to [bit/s]")
@@ -163,11 +164,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    bus = bus_from_args(args)
+    io = open_frame_io(bus_options_from_args(args), time_mod.perf_counter)
     try:
-        out = run_bus_load(bus, args.percent, bitrate=args.line_bitrate, stop=stop, duration=args.duration)
+        out = run_bus_load(io, args.percent, bitrate=args.line_bitrate, stop=stop, duration=args.duration)
     finally:
-        bus.shutdown()
+        io.shutdown()
     print(out)
     return 0
 

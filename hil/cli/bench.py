@@ -1,35 +1,28 @@
-"""``hil bench``: the latency/jitter suite. Runs the real controller loop against the rig and measures it.
-
-Each case (setup × scenario × tuning × rate) runs in a fresh child process (:mod:`hil.suites.bench.case`) with
-cyclictest beside it at the same interval; the figures are made by :mod:`hil.suites.bench.report` from
-:mod:`hil.suites.bench.stats`. Exit codes: 0 all cases met the thresholds, 1 one did not (or a case failed to
-run), 2 usage errors (including a tuning option the OS does not permit).
-
-``add_bench_parser(subparsers)`` registers the subcommand on ``hil``'s parser; ``cmd_bench(args)`` runs it;
-``main(argv)`` runs it on its own (``python -m hil.suites.bench.command ...``).
-"""
+"""``hil bench``: the latency/jitter suite (:mod:`hil.suites.bench`). Exit codes: 0 all cases met the
+thresholds, 1 one did not (or a case failed to run), 2 usage errors (including a tuning option the OS does
+not permit)."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
-import subprocess
 import sys
 from collections.abc import Sequence
 from typing import Any
 
-from hil.suites.bench.stats import check_thresholds
-from hil.timing import BEST_TUNING, Tuning
+from hil.cli.args import (
+    EXIT_NOT_BALANCED,
+    EXIT_OK,
+    EXIT_USAGE,
+    add_bus_arguments,
+    add_params_arguments,
+    add_tuning_arguments,
+    positive,
+)
+from hil.cli.args import tuning_from_args as run_tuning_from_args
+from hil.suites.bench.suite import SCENARIOS, SETUPS, run_case_child, sweep_summary, tuning_variants
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
-SCENARIOS = ("idle", "cpu", "bus", "cpu+bus")
-SETUPS = ("inproc", "twoproc")
-
-# The default is hil run's (hil.timing.BEST_TUNING, docs/timing.md); --no-tuning starts from every option off.
-DEFAULT_TUNING: dict[str, Any] = BEST_TUNING.as_dict()
-NO_TUNING: dict[str, Any] = Tuning().as_dict()
+EXIT_FAILED = EXIT_NOT_BALANCED
 
 
 def _rates(text: str) -> list[float]:
@@ -52,18 +45,16 @@ def _choices(allowed: Sequence[str]) -> Any:
     return parse
 
 
-def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``bench`` on ``hil``'s subparsers (created with ``parser_class=hil.cli.main._Parser``)."""
-    from hil.transport.frame_io import add_bus_arguments
-    from hil.cli.main import _add_params_args, _positive, add_tuning_arguments
-
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``bench`` to ``hil``'s subparsers."""
     b = subparsers.add_parser("bench", help="latency/jitter suite: the real loop against the rig, with the OS floor",
-                              description=__doc__.split("\n\n")[0])
-    _add_params_args(b)
+                              description="The latency/jitter suite: the real controller loop against the rig, "
+                                          "measured beside cyclictest.")
+    add_params_arguments(b)
     add_bus_arguments(b)
-    b.add_argument("--rate", type=_positive, default=1000.0, help="loop rate [Hz] (default 1000)")
+    b.add_argument("--rate", type=positive, default=1000.0, help="loop rate [Hz] (default 1000)")
     g = b.add_mutually_exclusive_group()
-    g.add_argument("--duration", type=_positive, default=None, help="seconds per case (default 10)")
+    g.add_argument("--duration", type=positive, default=None, help="seconds per case (default 10)")
     g.add_argument("--cycles", type=int, default=None, help="cycles per case")
     b.add_argument("--scenario", type=_choices(SCENARIOS), default=["idle"],
                    help="comma list of idle, cpu (load on the other cores), bus (background sender), cpu+bus")
@@ -95,32 +86,13 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def tuning_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The tuning dict a bench case carries: ``hil run``'s reading of the same options, as a dict."""
-    from hil.cli.main import tuning_from_args as run_tuning
-
-    return run_tuning(args).as_dict()
-
-
-def tuning_variants(best: dict[str, Any], *, fifo: int = 80, cpu: int | None = None) -> list[tuple[dict, bool]]:
-    """(tuning, openblas1) pairs that measure each option on and off: none, each alone, all, all but each."""
-    cpu = cpu if cpu is not None else max(os.sched_getaffinity(0))
-    full = {**best, "spin": best["spin"] or 200e-6, "timer_slack_ns": best["timer_slack_ns"] or 1,
-            "fifo_priority": best["fifo_priority"] or fifo, "cpus": best["cpus"] or [cpu], "gc_freeze": True,
-            "prealloc": True}
-    out: list[tuple[dict, bool]] = [(dict(NO_TUNING), False)]
-    for key in ("spin", "timer_slack_ns", "fifo_priority", "cpus", "gc_freeze", "prealloc"):
-        out.append(({**NO_TUNING, key: full[key]}, False))
-    out.append((dict(NO_TUNING), True))
-    out.append((dict(full), True))
-    for key in ("spin", "timer_slack_ns", "fifo_priority", "cpus", "gc_freeze", "prealloc"):
-        out.append(({**full, key: NO_TUNING[key]}, True))
-    out.append((dict(full), False))
-    return out
+    return run_tuning_from_args(args).as_dict()
 
 
 def build_cases(args: argparse.Namespace) -> list[dict[str, Any]]:
     """Every case the options ask for, in run order."""
-    from hil.suites.bench.report import tuning_label
     from hil.suites.bench.case import default_case
+    from hil.suites.bench.report import tuning_label
 
     base = default_case()
     base.update({
@@ -143,74 +115,10 @@ def build_cases(args: argparse.Namespace) -> list[dict[str, Any]]:
     return cases
 
 
-def _case_command(case: dict[str, Any]) -> list[str]:
-    cmd = [sys.executable, "-m", "hil.suites.bench.case", json.dumps(case)]
-    if case["setup"] == "twoproc" and (case["interface"] or "udp_multicast") == "udp_multicast":
-        from hil.suites.bench.case import _isolated_netns
-
-        if not _isolated_netns()[0]:
-            unshare = shutil.which("unshare")
-            if unshare is None or os.geteuid() != 0:
-                raise PermissionError("twoproc on udp_multicast needs a private network namespace: run as root "
-                                      "(unshare -n), or give a bus with -i/-c (e.g. socketcan vcan0)")
-            cmd = [unshare, "-n", "--", *cmd]
-    return cmd
-
-
-def run_case_child(case: dict[str, Any], timeout_pad: float = 60.0) -> dict[str, Any]:
-    """Run one case in a fresh child process; its figures, or ``{"error": ...}``."""
-    env = dict(os.environ)
-    if case["openblas1"]:
-        env["OPENBLAS_NUM_THREADS"] = "1"
-    else:
-        env.pop("OPENBLAS_NUM_THREADS", None)
-    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env["PYTHONPATH"] = repo + os.pathsep + env.get("PYTHONPATH", "")
-    duration = case["cycles"] / case["rate"] if case["cycles"] else case["duration"]
-    try:
-        proc = subprocess.run(_case_command(case), capture_output=True, text=True, env=env,
-                              timeout=duration + timeout_pad)
-    except PermissionError as err:
-        return {"label": case["label"], "rate_hz": case["rate"], "error": str(err), "usage": True}
-    except subprocess.TimeoutExpired:
-        return {"label": case["label"], "rate_hz": case["rate"], "error": "case timed out"}
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
-    if not lines:
-        return {"label": case["label"], "rate_hz": case["rate"],
-                "error": f"no result (exit {proc.returncode}): {proc.stderr.strip()[-500:]}"}
-    out = json.loads(lines[-1])
-    out.setdefault("label", case["label"])
-    out.setdefault("rate_hz", case["rate"])
-    if "error" in out and out["error"].startswith("tuning:"):
-        out["usage"] = True
-    return out
-
-
-def sweep_summary(results: list[dict[str, Any]], thresholds: dict[str, float | None], *,
-                  bitrate: float = 1e6) -> dict[str, Any]:
-    """Per rate: whether every case holds ``thresholds``, the bus load the rate needs; the highest rate that holds."""
-    from hil.suites.bench.load import background_bits_per_s, bus_load_for_rate, max_rate_for_bus
-    from hil.protocol import default_codec
-
-    bg = background_bits_per_s(default_codec())
-    rows = []
-    for rate in sorted({r["rate_hz"] for r in results if "rate_hz" in r}):
-        at = [r for r in results if r.get("rate_hz") == rate]
-        # a case that did not run does not hold: it fails with its error
-        fails = [f for r in at for f in ([f"case failed: {r['error']}"] if "error" in r else
-                                         check_thresholds(r, **thresholds))]
-        rows.append({"rate_hz": rate, "holds": not fails, "fails": fails,
-                     "bus_load_needed": bus_load_for_rate(rate, bitrate=bitrate, background_bits_per_s=bg)})
-    holding = [r["rate_hz"] for r in rows if r["holds"]]
-    return {"rates": rows, "highest_sustainable_hz": max(holding) if holding else None,
-            "thresholds": thresholds,
-            "bus_limit_hz": max_rate_for_bus(bitrate=bitrate, background_bits_per_s=bg),
-            "bus_limit_hz_two_frames_only": max_rate_for_bus(bitrate=bitrate)}
-
-
 def cmd_bench(args: argparse.Namespace) -> int:
     """``hil bench``: run the cases, report, and apply the thresholds."""
     from hil.suites.bench.report import plot, requirement_checks, table
+    from hil.suites.bench.stats import check_thresholds
 
     if args.cycles is not None and args.cycles < 10:
         print("hil bench: error: --cycles must be at least 10", file=sys.stderr)
@@ -268,17 +176,3 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.sweep:
         return EXIT_OK if report["sweep"]["highest_sustainable_hz"] is not None else EXIT_FAILED
     return EXIT_FAILED if failed else EXIT_OK
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m hil.suites.bench.command ...``: ``hil bench ...`` (the same parser, errors and exit codes)."""
-    from hil.cli.main import main as hil_main
-
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] != "bench":
-        argv = ["bench", *argv]
-    return hil_main(argv)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

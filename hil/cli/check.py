@@ -1,0 +1,48 @@
+"""``hil check``: bring-up of a rig before the motor is enabled."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from hil.cli.args import (
+    EXIT_NOT_BALANCED,
+    EXIT_OK,
+    add_bus_arguments,
+    add_params_arguments,
+    bus_options_from_args,
+    params_from_args,
+    positive,
+)
+
+
+def register(sub: Any) -> argparse.ArgumentParser:
+    """Add ``check`` to ``hil``'s subparsers."""
+    c = sub.add_parser("check", help="bring-up check of a rig: frames, rates, encoders, driver; --motor-test")
+    add_params_arguments(c)
+    add_bus_arguments(c)
+    c.add_argument("--duration", type=positive, default=3.0, help="seconds to listen (default 3)")
+    c.add_argument("--motor-test", action="store_true", help="then pulse the motor and check the direction")
+    c.add_argument("--volts", type=positive, default=1.5, help="motor-test voltage [V] (default 1.5)")
+    c.add_argument("--pulse", type=positive, default=0.2, help="motor-test pulse length [s] (default 0.2)")
+    c.add_argument("--json", action="store_true", help="machine-readable report")
+    c.set_defaults(func=cmd_check)
+    return c
+
+
+def check_options_from_args(args: argparse.Namespace) -> Any:
+    """The :class:`hil.app.check.CheckOptions` of ``hil check``'s options."""
+    from hil.app.check import CheckOptions
+
+    return CheckOptions(bus=bus_options_from_args(args), duration=args.duration, motor_test=args.motor_test,
+                        volts=args.volts, pulse=args.pulse)
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    """``hil check``: exit 0 when the rig looks right, 1 when it does not."""
+    from hil.app.check import format_report, run_check
+
+    report = run_check(params_from_args(args), check_options_from_args(args))
+    print(json.dumps(report, indent=2, default=str) if args.json else format_report(report))
+    return EXIT_OK if report["ok"] else EXIT_NOT_BALANCED

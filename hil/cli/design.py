@@ -1,0 +1,88 @@
+"""``hil design``, and the design options ``hil sim`` and ``hil run`` share (``--rate``, ``--q``, ``--r``,
+``--design``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from hil.cli.args import EXIT_OK, add_params_arguments, floats, params_from_args, positive
+from hil.errors import HilError
+from hil.params import INPUT_KINDS, RigParams
+
+
+def add_design_arguments(p: argparse.ArgumentParser, *, frozen: bool = False) -> None:
+    """``--rate``, ``--q``, ``--r``; with ``frozen``, ``--design FILE.json`` too."""
+    if frozen:
+        p.add_argument("--design", metavar="FILE.json", default=None,
+                       help="run this frozen design (hil design --json output) instead of designing at start-up")
+    p.add_argument("--rate", type=positive, default=None, help="loop rate [Hz] (default: the params' control.rate)")
+    p.add_argument("--q", type=floats(4), default=None, metavar="Q1,Q2,Q3,Q4",
+                   help="diagonal of Q on [theta, theta_dot, x, x_dot] (default 250,0,10,0)")
+    p.add_argument("--r", type=positive, default=None, help="R (default 0.1)")
+
+
+def design_from_args(args: argparse.Namespace, p: RigParams, kind: str | None = None) -> Any:
+    """The design the options ask for: a frozen one read from ``--design``, or one made from ``p``."""
+    from hil.control.design import design_from_report, make_design
+
+    if getattr(args, "design", None):
+        try:
+            with open(args.design, encoding="utf-8") as fh:
+                d = design_from_report(json.load(fh))
+        except (OSError, json.JSONDecodeError) as err:
+            raise HilError(f"cannot read design {args.design}: {err}") from None
+        if kind and d.model.input != kind:
+            raise HilError(f"design {args.design} is for {d.model.input} input; this needs {kind}")
+        if args.rate and abs(1.0 / d.dt - args.rate) > 1e-9:
+            raise HilError(f"design {args.design} is for {1.0 / d.dt:g} Hz, not --rate {args.rate:g}")
+        return d
+    return make_design(p, kind=kind or getattr(args, "input", None), rate=args.rate, q=args.q, r=args.r)
+
+
+def register(sub: Any) -> argparse.ArgumentParser:
+    """Add ``design`` to ``hil``'s subparsers."""
+    d = sub.add_parser("design", help="print the linear model, LQR gains, poles and Kalman gain")
+    add_params_arguments(d)
+    d.add_argument("--input", choices=INPUT_KINDS, default=None, help="model input (default voltage)")
+    add_design_arguments(d)
+    d.add_argument("--json", action="store_true", help="machine-readable output")
+    d.set_defaults(func=cmd_design)
+    return d
+
+
+def _fmt_matrix(m: Any, indent: str = "    ") -> str:
+    return "\n".join(indent + "  ".join(f"{v:12.5g}" for v in row) for row in m)
+
+
+def cmd_design(args: argparse.Namespace) -> int:
+    """``hil design``."""
+    from hil.control.design import design_report
+    from hil.control.model import tf_coefficients, transfer_functions
+
+    p = params_from_args(args)
+    d = design_from_args(args, p)
+    rep = design_report(d)
+    tfs = {k: tf_coefficients(v) for k, v in transfer_functions(d.model).items()}
+    rep["transfer_functions"] = tfs
+    rep["params"] = p.name
+    if args.json:
+        print(json.dumps(rep, indent=2))
+        return EXIT_OK
+    print(f"design for {p.name}: {rep['input']} input [{rep['input_unit']}], {rep['rate_hz']:g} Hz")
+    print(f"states: {', '.join(rep['states'])}; outputs: {', '.join(rep['outputs'])}")
+    print("A =\n" + _fmt_matrix(d.model.A))
+    print("B =\n" + _fmt_matrix(d.model.B))
+    print("C =\n" + _fmt_matrix(d.model.C))
+    print(f"Q = diag({', '.join(f'{v:g}' for v in rep['Q'])}), R = {rep['R']:g}")
+    print("K (continuous lqr)  = [" + "  ".join(f"{v:.4f}" for v in rep["K_continuous"]) + "]")
+    print("K (discrete dlqr)   = [" + "  ".join(f"{v:.4f}" for v in rep["K_discrete"]) + "]")
+    print("closed-loop poles (continuous): " + ", ".join(f"{re:.3f}{im:+.3f}j" for re, im in rep["poles_continuous"]))
+    print("closed-loop poles (discrete):   " + ", ".join(f"{re:.5f}{im:+.5f}j" for re, im in rep["poles_discrete"]))
+    print("Kalman gain (measurement update, columns theta, x) =\n" + _fmt_matrix(d.K_f))
+    for name, tf in tfs.items():
+        num = ", ".join(f"{c:.5g}" for c in tf["num"])
+        den = ", ".join(f"{c:.5g}" for c in tf["den"])
+        print(f"{name}: num [{num}]  den [{den}]")
+    return EXIT_OK

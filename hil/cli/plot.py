@@ -1,0 +1,31 @@
+"""``hil plot``: plot a telemetry file."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from hil.cli.args import EXIT_OK
+from hil.errors import HilError
+
+
+def register(sub: Any) -> argparse.ArgumentParser:
+    """Add ``plot`` to ``hil``'s subparsers."""
+    pl = sub.add_parser("plot", help="plot a telemetry file")
+    pl.add_argument("telemetry", help="telemetry CSV written by --telemetry")
+    pl.add_argument("--output", "-o", required=True, metavar="FILE.png")
+    pl.set_defaults(func=cmd_plot)
+    return pl
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    """``hil plot``."""
+    from hil.app.plot import plot_run
+    from hil.node.telemetry import read_csv
+
+    try:
+        data = read_csv(args.telemetry)
+    except (OSError, ValueError, StopIteration) as err:
+        raise HilError(f"cannot read telemetry {args.telemetry}: {err}") from err
+    plot_run(data, args.output, title=args.telemetry)
+    return EXIT_OK

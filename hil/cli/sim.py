@@ -1,0 +1,68 @@
+"""``hil sim``: rig and controller in one process on python-can's virtual bus."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from firmware_sim.faults import add_fault_arguments, faults_from_args
+from hil.cli.args import (
+    EXIT_NOT_BALANCED,
+    EXIT_OK,
+    add_params_arguments,
+    finite,
+    install_stop_signals,
+    params_from_args,
+    positive,
+)
+from hil.cli.design import add_design_arguments, design_from_args
+from hil.cli.report import print_summary
+
+
+def register(sub: Any) -> argparse.ArgumentParser:
+    """Add ``sim`` to ``hil``'s subparsers."""
+    s = sub.add_parser("sim", help="rig + controller in one process on python-can's virtual bus")
+    add_params_arguments(s)
+    add_design_arguments(s)
+    s.add_argument("--duration", type=positive, default=5.0, help="simulated seconds (default 5)")
+    s.add_argument("--theta0", type=finite, default=0.2, help="initial pendulum angle from upright [rad]")
+    s.add_argument("--x0", type=finite, default=0.0, help="initial cart position [m]")
+    s.add_argument("--lockstep", action="store_true", help="simulated clock: deterministic, as fast as the CPU")
+    s.add_argument("--seed", type=int, default=0, help="random seed (disturbances)")
+    s.add_argument("--disturbance", type=finite, default=0.0, help="random force on the cart, std [N]")
+    s.add_argument("--json", action="store_true", help="print the summary as JSON")
+    s.add_argument("--plot", metavar="FILE.png", help="plot theta, x, V and the estimate against the truth")
+    s.add_argument("--trace", metavar="FILE", help="CAN trace (python-can logger; suffix .log/.asc/.blf)")
+    s.add_argument("--telemetry", metavar="FILE.csv", help="per-cycle telemetry file")
+    add_fault_arguments(s)
+    s.add_argument("--recover", action="store_true", help="re-arm after stale data or a limit (see hil run)")
+    s.add_argument("--hold", choices=("off", "start", "always"), default="off",
+                   help="the simulated assistant holding the pendulum until the driver is enabled (see firmware-sim)")
+    s.set_defaults(func=cmd_sim)
+    return s
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    """``hil sim``."""
+    from hil.app.sim import SimConfig, run_sim
+
+    p = params_from_args(args)
+    d = design_from_args(args, p, "voltage")
+    rate = 1.0 / d.dt
+    stop_reason = install_stop_signals()
+    cfg = SimConfig(duration=args.duration, theta0=args.theta0, x0=args.x0, rate=rate, lockstep=args.lockstep,
+                    seed=args.seed, disturbance=args.disturbance, trace=args.trace, faults=faults_from_args(args),
+                    hold=args.hold, recover=args.recover)
+    result = run_sim(p, d, cfg, should_stop=lambda: bool(stop_reason))
+    if stop_reason:
+        result.summary["interrupted_by"] = stop_reason[0]
+    if args.telemetry:
+        result.node.telemetry.write_csv(args.telemetry)
+    if args.plot:
+        from hil.app.plot import plot_run
+
+        plot_run(result.node.telemetry.array(), args.plot, title=f"hil sim: {p.name}, {rate:g} Hz")
+    print_summary(result.summary, args.json)
+    if stop_reason:
+        return EXIT_OK
+    return EXIT_OK if result.summary["balanced"] else EXIT_NOT_BALANCED
