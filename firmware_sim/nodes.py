@@ -21,6 +21,12 @@ from hil.protocol import Codec, DriverStatus, EncoderSample, Heartbeat, MotorCom
 from hil.transport import FrameIO
 
 
+def send_counted(io: FrameIO, codec: Codec, rec: object, kind: str, sent: Counter[str]) -> None:
+    """Encode and send ``rec``, counting it in ``sent`` under ``kind`` (or ``kind_failed``)."""
+    arb, data = codec.encode(rec)
+    sent[kind if io.send(arb, data) else f"{kind}_failed"] += 1
+
+
 class Periodic:
     """A schedule of absolute due times with a fixed period [s]; ``due(now)`` says whether to send."""
 
@@ -58,11 +64,7 @@ class EncoderNode:
         return sample
 
     def send(self, rec: object, kind: str) -> None:
-        arb, data = self.codec.encode(rec)
-        if self.io.send(arb, data):
-            self.sent[kind] += 1
-        else:
-            self.sent[f"{kind}_failed"] += 1
+        send_counted(self.io, self.codec, rec, kind, self.sent)
 
     def tick(self, now: float, x: float, theta: float) -> bool:
         """Send what is due at ``now``; True when a sample went out."""
@@ -121,11 +123,7 @@ class DriverNode:
         )
 
     def send(self, rec: object, kind: str) -> None:
-        arb, data = self.codec.encode(rec)
-        if self.io.send(arb, data):
-            self.sent[kind] += 1
-        else:
-            self.sent[f"{kind}_failed"] += 1
+        send_counted(self.io, self.codec, rec, kind, self.sent)
 
     def tick(self, now: float, current: float, at_stop: int) -> None:
         """Run the watchdog and send what is due at ``now``."""

@@ -78,7 +78,7 @@ while read -r m; do insmod "$m" || fail "insmod $m failed"; done < /modules.list
 ip link set up dev lo
 ip link add dev vcan0 type vcan && ip link set up dev vcan0 || fail "cannot bring up vcan0"
 run=
-for a in $(cat /proc/cmdline); do case "$a" in hil.app.run=*) run="${a#hil.app.run=}";; esac; done
+for a in $(cat /proc/cmdline); do case "$a" in hil.run=*) run="${a#hil.run=}";; esac; done
 opts="trans=virtio,version=9p2000.L,msize=@MSIZE@"
 mount -t 9p -o "ro,cache=loose,$opts" hostroot /newroot || fail "cannot mount the host root"
 mount -t tmpfs -o mode=0755 ovl /ovl
@@ -356,7 +356,7 @@ def qemu_command(
         ]
 
     noise = "loglevel=7" if verbose else "quiet loglevel=0"
-    append = f"console=ttyS0 {noise} panic=-1 rdinit=/init mitigations=off hil.app.run={run_dir}"
+    append = f"console=ttyS0 {noise} panic=-1 rdinit=/init mitigations=off hil.run={run_dir}"
     fixed = "-accel tcg,thread=multi -cpu max -machine q35 -nodefaults -nic none -nographic"
     fixed += " -serial stdio -monitor none -no-reboot"
     return [

@@ -90,16 +90,23 @@ class FrameIO:
         self.last_backend_time = math.nan
         self.last_arrival: float | None = None
         self.listener = listener  # e.g. a can.Logger: sees every frame sent and received here
-    def send(self, arbitration_id: int, data: bytes) -> bool:
-        """Send one classic 11-bit data frame; False (and counted) when the backend refuses it."""
-        msg = _WireMessage(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+
+    def _transmit(self, msg: can.Message, what: str) -> bool:
+        """Hand ``msg`` to the backend; False (counted, the error text kept) when it refuses it."""
         try:
             self.bus.send(msg, timeout=0.001)
         except (can.CanError, OSError, ValueError) as err:
             self.stats["tx_error"] += 1
-            self.last_error = self.last_tx_error = f"send 0x{arbitration_id:03X}: {err}"
+            self.last_error = self.last_tx_error = f"{what}: {err}"
             return False
         self.stats["tx"] += 1
+        return True
+
+    def send(self, arbitration_id: int, data: bytes) -> bool:
+        """Send one classic 11-bit data frame; False (and counted) when the backend refuses it."""
+        msg = _WireMessage(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        if not self._transmit(msg, f"send 0x{arbitration_id:03X}"):
+            return False
         self._sent_recently.append((arbitration_id, bytes(data)))
         self._sent_ids.add(arbitration_id)
         if self.listener is not None:
@@ -110,14 +117,7 @@ class FrameIO:
 
     def send_message(self, msg: can.Message) -> bool:
         """Send any python-can message as it is (error frames, remote frames: for fault injection)."""
-        try:
-            self.bus.send(msg, timeout=0.001)
-        except (can.CanError, OSError, ValueError) as err:
-            self.stats["tx_error"] += 1
-            self.last_error = self.last_tx_error = f"send: {err}"
-            return False
-        self.stats["tx"] += 1
-        return True
+        return self._transmit(msg, "send")
 
     def recv(self, timeout: float = 0.0) -> can.Message | None:
         """The next received frame, or None after ``timeout`` [s] (0: poll).
