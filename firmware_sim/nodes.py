@@ -21,10 +21,16 @@ from hil.protocol import Codec, DriverStatus, EncoderSample, Heartbeat, MotorCom
 from hil.transport import FrameIO
 
 
-def send_counted(io: FrameIO, codec: Codec, rec: object, kind: str, sent: Counter[str]) -> None:
-    """Encode and send ``rec``, counting it in ``sent`` under ``kind`` (or ``kind_failed``)."""
-    arb, data = codec.encode(rec)
-    sent[kind if io.send(arb, data) else f"{kind}_failed"] += 1
+class _Sender:
+    """What both nodes do to send: encode a record and count it under ``kind`` (or ``kind_failed``)."""
+
+    io: FrameIO
+    codec: Codec
+    sent: Counter[str]
+
+    def send(self, rec: object, kind: str) -> None:
+        arb, data = self.codec.encode(rec)
+        self.sent[kind if self.io.send(arb, data) else f"{kind}_failed"] += 1
 
 
 class Periodic:
@@ -44,7 +50,7 @@ class Periodic:
         return True
 
 
-class EncoderNode:
+class EncoderNode(_Sender):
     """Sends an EncoderSample every ``1/enc.rate`` s and a heartbeat every 100 ms."""
 
     def __init__(self, io: FrameIO, codec: Codec, enc: Encoders) -> None:
@@ -63,9 +69,6 @@ class EncoderNode:
         self.counter = next_counter(self.counter, 8)
         return sample
 
-    def send(self, rec: object, kind: str) -> None:
-        send_counted(self.io, self.codec, rec, kind, self.sent)
-
     def tick(self, now: float, x: float, theta: float) -> bool:
         """Send what is due at ``now``; True when a sample went out."""
         sent_sample = False
@@ -79,7 +82,7 @@ class EncoderNode:
         return sent_sample
 
 
-class DriverNode:
+class DriverNode(_Sender):
     """Takes MotorCommand frames into :class:`MotorDriver`; sends DriverStatus (10 ms) and a heartbeat."""
 
     def __init__(self, io: FrameIO, codec: Codec, driver: MotorDriver) -> None:
@@ -121,9 +124,6 @@ class DriverNode:
             end_stop_neg=at_stop < 0, end_stop_pos=at_stop > 0, clamped=d.clamped,
             counter=self.status_counter, rejected_count=d.rejected % 256,
         )
-
-    def send(self, rec: object, kind: str) -> None:
-        send_counted(self.io, self.codec, rec, kind, self.sent)
 
     def tick(self, now: float, current: float, at_stop: int) -> None:
         """Run the watchdog and send what is due at ``now``."""

@@ -118,6 +118,7 @@ class Controller:
         self._prev_cycle_t: float | None = None  # the last cycle's time (supervise)
         self._resync = False  # set by catch_up: take the next sample without the innovation gate
         self.stage_times = (0.0, 0.0)  # the last timed update's (estimate + supervise, control + predict) [s]
+        self.stage_end = 0.0  # the timer's reading at the end of the last timed update [s]
 
     # -- transitions -----------------------------------------------------------------------------
     def arm(self) -> None:
@@ -309,24 +310,30 @@ class Controller:
             self._resync = True
         return max(0, steps)
 
-    def update(self, t: float, dt: float, r: Reading, *, read_time: float = 0.0,
-               timer: Callable[[], float] | None = None) -> Command:
+    def update(self, t: float, dt: float, r: Reading, read_time: float = 0.0,
+               timer: Callable[[], float] | None = None, started: float | None = None) -> Command:
         """The whole cycle at time ``t`` [s] with period ``dt`` [s] on what the hardware interface read.
 
         Predict through periods a late cycle missed, estimate (the sample's age is taken at ``t +
         read_time``, the moment the read ended), supervise, control, and predict with the command. With
-        ``timer`` (a CPU clock [s]) the two stages' durations are kept in ``stage_times`` (estimate and
-        supervise; control and predict). This is the one cycle: production and tests both run it.
+        ``timer`` (a CPU clock [s]; ``started``: its reading when the update began, if the caller has it)
+        the two stages' durations are kept in ``stage_times`` (estimate and supervise; control and
+        predict) and the end in ``stage_end``. This is the one cycle: production and tests both run it.
         """
-        if timer is not None:
-            c0 = timer()
+        if timer is None:
+            self.catch_up(t, dt)
+            self.estimate(r, t + read_time)
+            self.supervise(t, r)
+            cmd = self.control()
+            self.finish()
+            return cmd
+        c0 = timer() if started is None else started
         self.catch_up(t, dt)
         self.estimate(r, t + read_time)
         self.supervise(t, r)
-        if timer is not None:
-            c1 = timer()
+        c1 = timer()
         cmd = self.control()
         self.finish()
-        if timer is not None:
-            self.stage_times = (c1 - c0, timer() - c1)
+        c2 = self.stage_end = timer()
+        self.stage_times = (c1 - c0, c2 - c1)
         return cmd

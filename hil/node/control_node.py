@@ -39,9 +39,9 @@ class ControlNode:
         r = self.rig.read(t)
         c1 = timer()
         ctl = self.ctl
-        cmd = ctl.update(t, dt, r, read_time=c1 - c0, timer=timer)
+        cmd = ctl.update(t, dt, r, c1 - c0, timer, c1)  # positional: the hot path
         t_estimate, t_control = ctl.stage_times
-        c3 = timer()
+        c3 = ctl.stage_end
         self.rig.write(t, cmd.voltage, cmd.enable, cmd.sample_ref)
         c4 = timer()
         if self._next_heartbeat is None or t >= self._next_heartbeat:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 from hil.control.angles import wrap_angle
@@ -34,16 +35,6 @@ from hil.transport import FrameIO, describe_error_frame
 DROPPED = (*DROP_REASONS, "stale_sample", "counter_jump", "foreign_command")
 
 
-def _angle(enc: Encoders, pend_count: float) -> float:
-    """The pendulum angle [rad] of a count, before the offset: the count's centre, signed."""
-    return enc.pend_sign * (pend_count + 0.5) * enc.pend_rad_per_count
-
-
-def _position(enc: Encoders, cart_count: float) -> float:
-    """The cart position [m] of a count, before the offset: the count's centre, signed."""
-    return enc.cart_sign * (cart_count + 0.5) * enc.cart_m_per_count
-
-
 def calibrate(enc: Encoders, sample: EncoderSample) -> tuple[float, float]:
     """(theta [rad] wrapped to [-pi, pi), x [m]) from raw counts, by the rig's calibration.
 
@@ -51,19 +42,21 @@ def calibrate(enc: Encoders, sample: EncoderSample) -> tuple[float, float]:
     reading (taking n itself biases every reading by half a count, which an LQR turns into a standing
     cart offset of K_theta / K_x times that bias).
     """
-    x = _position(enc, sample.cart_count) + enc.cart_offset_m
-    theta = _angle(enc, sample.pend_count) + enc.pend_offset_rad
+    x = enc.cart_sign * (sample.cart_count + 0.5) * enc.cart_m_per_count + enc.cart_offset_m
+    theta = enc.pend_sign * (sample.pend_count + 0.5) * enc.pend_rad_per_count + enc.pend_offset_rad
     return wrap_angle(theta), x
 
 
 def hanging_offset(enc: Encoders, pend_count: float) -> float:
     """The ``pend_offset_rad`` [rad] that makes a pendulum hanging at ``pend_count`` (a mean) read pi."""
-    return math.remainder(math.pi - _angle(enc, pend_count), 2 * math.pi)
+    theta, _ = calibrate(replace(enc, pend_offset_rad=0.0), EncoderSample(0, pend_count, 0))  # type: ignore[arg-type]
+    return math.remainder(math.pi - theta, 2 * math.pi)
 
 
 def centring_offset(enc: Encoders, cart_count: float) -> float:
     """The ``cart_offset_m`` [m] that makes a cart at ``cart_count`` (a mean) read 0."""
-    return -_position(enc, cart_count)
+    _, x = calibrate(replace(enc, cart_offset_m=0.0), EncoderSample(cart_count, 0, 0))  # type: ignore[arg-type]
+    return -x
 
 
 class RigInterface:

@@ -105,8 +105,13 @@ class FrameIO:
     def send(self, arbitration_id: int, data: bytes) -> bool:
         """Send one classic 11-bit data frame; False (and counted) when the backend refuses it."""
         msg = _WireMessage(arbitration_id=arbitration_id, data=data, is_extended_id=False)
-        if not self._transmit(msg, f"send 0x{arbitration_id:03X}"):
+        try:  # _transmit written out: this is the hot path of every cycle
+            self.bus.send(msg, timeout=0.001)
+        except (can.CanError, OSError, ValueError) as err:
+            self.stats["tx_error"] += 1
+            self.last_error = self.last_tx_error = f"send 0x{arbitration_id:03X}: {err}"
             return False
+        self.stats["tx"] += 1
         self._sent_recently.append((arbitration_id, bytes(data)))
         self._sent_ids.add(arbitration_id)
         if self.listener is not None:
