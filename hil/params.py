@@ -30,6 +30,11 @@ class CartPole:
     M: cart mass [kg]; m: pendulum mass [kg]; l: pivot to the pendulum's centre of mass [m];
     J: pendulum inertia about its centre of mass [kg m^2]; b: cart viscous friction [N s/m];
     g: gravity [m/s^2].
+
+    Dry friction (0 = none, today's ideal cart): coulomb: the cart's kinetic (sliding) friction [N];
+    stiction: the force that breaks a resting cart loose [N], >= coulomb (0 means equal to coulomb);
+    pivot_damping: viscous friction at the pendulum's pivot [N m s/rad]; pivot_coulomb: dry friction
+    torque at the pivot [N m], which also holds a resting pendulum up to that torque.
     """
 
     M: float
@@ -38,6 +43,15 @@ class CartPole:
     J: float
     b: float = 0.0
     g: float = 9.81
+    coulomb: float = 0.0
+    stiction: float = 0.0
+    pivot_damping: float = 0.0
+    pivot_coulomb: float = 0.0
+
+    @property
+    def breakaway(self) -> float:
+        """The force [N] that starts a resting cart moving: stiction, or coulomb when stiction is 0."""
+        return self.stiction if self.stiction > 0 else self.coulomb
 
     @staticmethod
     def uniform_rod_inertia(m: float, l: float) -> float:  # noqa: E741
@@ -80,11 +94,16 @@ class Drive:
 
 @dataclass(frozen=True)
 class Driver:
-    """The motor driver node: v_limit [V] (symmetric clamp), watchdog [s] without a valid command."""
+    """The motor driver node: v_limit [V] (symmetric clamp), watchdog [s] without a valid command.
+
+    current_limit [A]: the amplifier's current limit; above it the power stage lowers its voltage so
+    that |i| stays at the limit (0 = unlimited).
+    """
 
     v_limit: float = 10.0
     watchdog: float = 0.05
     counter_max_gap: int = 3
+    current_limit: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -263,10 +282,18 @@ def validate(p: RigParams) -> RigParams:
     for key, value in positive.items():
         if not value > 0:
             raise ParamsError(f"{key} must be > 0, got {value!r}")
-    non_negative = {"cartpole.b": p.cartpole.b, "drive.L": p.drive.L, "drive.rotor_inertia": p.drive.rotor_inertia}
+    non_negative = {
+        "cartpole.b": p.cartpole.b, "cartpole.coulomb": p.cartpole.coulomb, "cartpole.stiction": p.cartpole.stiction,
+        "cartpole.pivot_damping": p.cartpole.pivot_damping, "cartpole.pivot_coulomb": p.cartpole.pivot_coulomb,
+        "drive.L": p.drive.L, "drive.rotor_inertia": p.drive.rotor_inertia,
+        "driver.current_limit": p.driver.current_limit,
+    }
     for key, value in non_negative.items():
         if value < 0:
             raise ParamsError(f"{key} must be >= 0, got {value!r}")
+    if 0 < p.cartpole.stiction < p.cartpole.coulomb:
+        raise ParamsError(f"cartpole.stiction ({p.cartpole.stiction} N) must be >= cartpole.coulomb "
+                          f"({p.cartpole.coulomb} N), or 0 to mean equal to it")
     for key, sign in (("encoders.cart_sign", p.encoders.cart_sign), ("encoders.pend_sign", p.encoders.pend_sign)):
         if sign not in (1, -1):
             raise ParamsError(f"{key} must be 1 or -1, got {sign!r}")

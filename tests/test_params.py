@@ -77,3 +77,37 @@ def test_non_finite_values_are_refused(tmp_path):
     with pytest.raises(ParamsError, match="finite"):
         params.load(f)
     assert math.isfinite(params.load("default").cartpole.M)
+
+
+def test_friction_and_current_limit_default_to_the_ideal_rig():
+    p = params.load("default")
+    assert (p.cartpole.coulomb, p.cartpole.stiction, p.cartpole.pivot_damping, p.cartpole.pivot_coulomb) == (0, 0, 0, 0)
+    assert p.driver.current_limit == 0.0
+
+
+def test_friction_keys_are_settable_by_toml_and_set(tmp_path):
+    f = tmp_path / "rig.toml"
+    f.write_text("[cartpole]\ncoulomb = 0.8\nstiction = 1.2\npivot_damping = 0.0024\n[driver]\ncurrent_limit = 4\n")
+    p = params.override(params.load(f), ["cartpole.pivot_coulomb=1e-3"])
+    assert (p.cartpole.coulomb, p.cartpole.stiction, p.cartpole.breakaway) == (0.8, 1.2, 1.2)
+    assert p.cartpole.pivot_damping == 0.0024 and p.cartpole.pivot_coulomb == 1e-3
+    assert p.driver.current_limit == 4.0
+
+
+def test_stiction_zero_means_breakaway_at_the_coulomb_force():
+    p = params.override(params.load("default"), ["cartpole.coulomb=0.5"])
+    assert p.cartpole.stiction == 0.0 and p.cartpole.breakaway == 0.5
+
+
+@pytest.mark.parametrize(
+    "key", ["cartpole.coulomb", "cartpole.stiction", "cartpole.pivot_damping", "cartpole.pivot_coulomb",
+            "driver.current_limit"],
+)
+def test_negative_friction_or_current_limit_is_an_error_naming_the_key(key):
+    with pytest.raises(ParamsError, match=key.replace(".", r"\.")):
+        params.override(params.load("default"), [f"{key}=-0.1"])
+
+
+def test_stiction_below_coulomb_is_an_error_naming_stiction():
+    with pytest.raises(ParamsError, match=r"cartpole\.stiction .* must be >= cartpole\.coulomb"):
+        params.override(params.load("default"), ["cartpole.coulomb=1.0", "cartpole.stiction=0.5"])
