@@ -108,14 +108,14 @@ class DriverNode:
         self.stats[verdict] += 1
         return verdict
 
-    def status(self, current: float, at_stop: int) -> DriverStatus:
-        """The status record for the driver's present state (pure)."""
+    def status(self, current: float, at_stop: int, current_limited: bool = False) -> DriverStatus:
+        """The status record for the driver's present state (pure); the plant gives current and its limit flag."""
         d = self.driver
         return DriverStatus(
             applied_voltage=round(d.output(at_stop), 3), current=max(-30.0, min(30.0, current)),
             enabled=d.enabled, watchdog_tripped=d.watchdog_tripped, fault_latched=d.fault_latched,
             end_stop_neg=at_stop < 0, end_stop_pos=at_stop > 0, clamped=d.clamped,
-            counter=self.status_counter, rejected_count=d.rejected % 256,
+            counter=self.status_counter, rejected_count=d.rejected % 256, current_limited=current_limited,
         )
 
     def send(self, rec: object, kind: str) -> None:
@@ -125,11 +125,11 @@ class DriverNode:
         else:
             self.sent[f"{kind}_failed"] += 1
 
-    def tick(self, now: float, current: float, at_stop: int) -> None:
+    def tick(self, now: float, current: float, at_stop: int, current_limited: bool = False) -> None:
         """Run the watchdog and send what is due at ``now``."""
         self.driver.tick(now)
         if self.status_due.due(now):
-            self.send(self.status(current, at_stop), "DriverStatus")
+            self.send(self.status(current, at_stop, current_limited), "DriverStatus")
             self.status_counter = next_counter(self.status_counter, 4)
         if self.heartbeat_due.due(now):
             d = self.driver

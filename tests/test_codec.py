@@ -26,7 +26,7 @@ amps = st.floats(-30.0, 30.0, allow_nan=False)
 encoder_samples = st.builds(EncoderSample, i24, i24, st.integers(0, 255))
 commands = st.builds(MotorCommand, volts, st.booleans(), st.integers(0, 15), st.integers(0, 255))
 statuses = st.builds(DriverStatus, volts, amps, st.booleans(), st.booleans(), st.booleans(), st.booleans(),
-                     st.booleans(), st.booleans(), st.integers(0, 15), st.integers(0, 255))
+                     st.booleans(), st.booleans(), st.integers(0, 15), st.integers(0, 255), st.booleans())
 heartbeats = st.builds(Heartbeat, st.sampled_from(["hil", "encoder", "driver"]), st.sampled_from(list(NodeState)),
                        st.integers(0, 255))
 
@@ -60,6 +60,17 @@ def test_statuses_round_trip_within_resolution(rec):
     assert abs(out.current - rec.current) <= 0.0005 + 1e-12
     assert out.counter == rec.counter and out.rejected_count == rec.rejected_count
     assert (out.enabled, out.fault_latched, out.end_stop_pos) == (rec.enabled, rec.fault_latched, rec.end_stop_pos)
+    assert out.current_limited == rec.current_limited
+
+
+def test_current_limited_is_bit_38_of_driver_status():
+    """The flag sits between Clamped (bit 37) and the counter (bits 40-43); bit 39 stays spare."""
+    base = DriverStatus(1.0, 2.0, True, False, False, False, False, False, 3, 4)
+    arb, plain = codec.encode(base)
+    _, flagged = codec.encode(DriverStatus(1.0, 2.0, True, False, False, False, False, False, 3, 4, True))
+    word = int.from_bytes(plain, "little") ^ int.from_bytes(flagged, "little")
+    assert word & ((1 << 56) - 1) == 1 << 38  # only bit 38 differs outside the CRC byte
+    assert codec.decode(arb, flagged).current_limited and not codec.decode(arb, plain).current_limited
 
 
 @given(heartbeats)

@@ -52,7 +52,11 @@ class MotorCommand:
 
 @dataclass(frozen=True, slots=True)
 class DriverStatus:
-    """Driver -> controller: what the driver does now [V, A] and its flags."""
+    """Driver -> controller: what the driver does now [V, A] and its flags.
+
+    ``current_limited``: the amplifier holds the current at its limit (last, with a default, so that
+    positional construction from before the flag existed still means the same).
+    """
 
     applied_voltage: float
     current: float
@@ -64,6 +68,7 @@ class DriverStatus:
     clamped: bool
     counter: int
     rejected_count: int
+    current_limited: bool = False
 
 
 @dataclass(frozen=True, slots=True)
