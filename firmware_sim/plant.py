@@ -1,18 +1,27 @@
-"""The rig's physics: the nonlinear cart-pole with friction, driven by a DC motor through gearbox and belt.
+"""The rig's physics: the nonlinear cart-pole with friction, driven by a DC motor through gearbox and pinion.
 
 This is the truth the controller cannot see. The equations are the seeds' Newton-Euler form with
-cart friction (seed 001, unlinearised):
+cart friction (seed 001, unlinearised), plus dry friction at the cart and friction at the pivot:
 
-    (M + m) x_dd + b x_dot + m l theta_dd cos(theta) - m l theta_dot^2 sin(theta) = F
-    (J + m l^2) theta_dd - m g l sin(theta) = -m l x_dd cos(theta)
+    (M + m) x_dd + b x_dot + m l theta_dd cos(theta) - m l theta_dot^2 sin(theta) = F - F_c
+    (J + m l^2) theta_dd - m g l sin(theta) = -m l x_dd cos(theta) - B_p theta_dot - T_c
 
-with theta from upright (positive: top leans to +x). The motor puts F = Kg Kt i / r on the cart and
-its rotor adds Jm Kg^2 / r^2 to the cart's inertia; the armature obeys L di/dt = V - R i - Ke Kg x_dot / r
-(with L = 0 the current follows the voltage at once). End stops at +-track/2 stop the cart dead:
-an inelastic impact whose impulse also kicks the pendulum.
+with theta from upright (positive: top leans to +x). F_c = coulomb sign(x_dot) while the cart slides;
+a resting cart stays at rest (x_dd = 0) while the force needed to hold it is at most the breakaway
+force (stiction). T_c = pivot_coulomb sign(theta_dot) likewise, and a resting pivot sticks while the
+torque needed to hold it is at most pivot_coulomb. Sticking is exact: the velocity is exactly 0 and
+the position does not move, because the integrator locates every velocity zero crossing of a
+sliding cart or pivot inside its step and decides there whether it sticks or reverses.
 
-The equations are pure functions over frozen parameters; :class:`Plant` integrates them with a fixed-step
-classical Runge-Kutta (RK4), ``max_step`` at most per substep.
+The motor puts F = Kg Kt i / r on the cart and its rotor adds Jm Kg^2 / r^2 to the cart's inertia;
+the armature obeys L di/dt = V - R i - Ke Kg x_dot / r (with L = 0 the current follows at once). A
+current-limited amplifier keeps |i| <= current_limit by lowering the voltage it applies. End stops at
++-track/2 stop the cart dead: an inelastic impact whose impulse also kicks the pendulum.
+
+Integration: each substep (``max_step`` at most) is one step of the Cox-Matthews exponential RK4
+(ETDRK4) on the state (theta, theta_dot, x, x_dot, i). For the mechanics it is the classical RK4; for
+the current it is exact for the stiff electrical pole (L/R = 69 us against 0.25 ms substeps, where
+classical RK4 on i would be unstable: h R / L = 3.6 > 2.785) and it takes the back-EMF at every stage.
 """
 
 from __future__ import annotations
@@ -25,6 +34,10 @@ from hil.params import CartPole, Drive, RigParams
 
 # state: (theta [rad], theta_dot [rad/s], x [m], x_dot [m/s])
 State = tuple[float, float, float, float]
+# state with the armature current: (theta, theta_dot, x, x_dot, i [A])
+Full = tuple[float, float, float, float, float]
+
+MAX_EVENTS = 8  # stick/slip mode changes handled inside one substep; more is a numerical pathology
 
 
 class Coefficients(NamedTuple):
@@ -40,29 +53,83 @@ class Coefficients(NamedTuple):
     b: float
 
 
+class Friction(NamedTuple):
+    """Dry and pivot friction: coulomb [N], breakaway [N] (>= coulomb), pivot_damping [N m s/rad],
+    pivot_coulomb [N m] (also the pivot's breakaway torque)."""
+
+    coulomb: float = 0.0
+    breakaway: float = 0.0
+    pivot_damping: float = 0.0
+    pivot_coulomb: float = 0.0
+
+
+NO_FRICTION = Friction()
+
+
 def coefficients(cp: CartPole, extra_cart_mass: float = 0.0) -> Coefficients:
     """Coefficients of the cart-pole; ``extra_cart_mass`` [kg] moves with the cart only (reflected rotor)."""
     ml = cp.m * cp.l
     return Coefficients(a11=cp.M + extra_cart_mass + cp.m, ml=ml, jp=cp.J + ml * cp.l, mgl=ml * cp.g, b=cp.b)
 
 
+def friction(cp: CartPole) -> Friction:
+    """The friction figures of the cart-pole."""
+    return Friction(cp.coulomb, cp.breakaway, cp.pivot_damping, cp.pivot_coulomb)
+
+
+def _sign(v: float) -> int:
+    return (v > 0) - (v < 0)
+
+
 def accelerations(c: Coefficients, theta: float, theta_dot: float, x_dot: float, force: float) -> tuple[float, float]:
-    """(theta_dd [rad/s^2], x_dd [m/s^2]) of the nonlinear cart-pole under cart force ``force`` [N].
+    """(theta_dd [rad/s^2], x_dd [m/s^2]) of the nonlinear cart-pole under cart force ``force`` [N], no dry friction.
 
     Solves [[M+m, ml cos], [ml cos, J+ml^2]] [x_dd, theta_dd] = [F - b x_dot + ml theta_dot^2 sin, m g l sin].
     """
-    a11, ml, jp, mgl, b = c
+    return mode_accelerations(c, NO_FRICTION, theta, theta_dot, x_dot, force, 1, 1)
+
+
+def _loads(c: Coefficients, fr: Friction, theta: float, theta_dot: float, x_dot: float,
+           force: float) -> tuple[float, float, float]:
+    """(cos theta, r1, r2): the right-hand sides without the dry friction terms [N], [N m]."""
     s, co = math.sin(theta), math.cos(theta)
-    a12 = ml * co
-    r1 = force - b * x_dot + ml * theta_dot * theta_dot * s
-    r2 = mgl * s
-    det = a11 * jp - a12 * a12
-    return (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+    r1 = force - c.b * x_dot + c.ml * theta_dot * theta_dot * s
+    r2 = c.mgl * s - fr.pivot_damping * theta_dot
+    return co, r1, r2
 
 
-def pinned_theta_acceleration(c: Coefficients, theta: float) -> float:
-    """theta_dd [rad/s^2] while the cart is held at an end stop (x_dd = 0)."""
-    return c.mgl * math.sin(theta) / c.jp
+def mode_accelerations(c: Coefficients, fr: Friction, theta: float, theta_dot: float, x_dot: float, force: float,
+                       cart: int, pivot: int) -> tuple[float, float]:
+    """(theta_dd, x_dd) in a stick/slip mode: ``cart``/``pivot`` is 0 when held at rest, else the sliding direction.
+
+    A held degree of freedom has zero acceleration (its constraint force does not enter the other's
+    equation beyond that); a sliding one feels its dry friction against the direction of motion.
+    """
+    co, r1, r2 = _loads(c, fr, theta, theta_dot, x_dot, force)
+    a12 = c.ml * co
+    r1 -= fr.coulomb * cart
+    r2 -= fr.pivot_coulomb * pivot
+    if cart and pivot:
+        det = c.a11 * c.jp - a12 * a12
+        return (c.a11 * r2 - a12 * r1) / det, (c.jp * r1 - a12 * r2) / det
+    if cart:
+        return 0.0, r1 / c.a11
+    if pivot:
+        return r2 / c.jp, 0.0
+    return 0.0, 0.0
+
+
+def holding_loads(c: Coefficients, fr: Friction, theta: float, theta_dot: float, x_dot: float, force: float,
+                  cart: int, pivot: int) -> tuple[float, float]:
+    """(F_hold [N], T_hold [N m]): what friction must supply to keep a held cart / pivot at rest.
+
+    For a held cart with the pendulum free, F_hold = F - b x_dot + m l theta_dot^2 sin - m l cos theta_dd_pinned
+    (x_dot = 0); for a held pivot, T_hold = m g l sin - B_p theta_dot - m l cos x_dd. Zero for a sliding one.
+    """
+    co, r1, r2 = _loads(c, fr, theta, theta_dot, x_dot, force)
+    theta_dd, x_dd = mode_accelerations(c, fr, theta, theta_dot, x_dot, force, cart, pivot)
+    a12 = c.ml * co
+    return (0.0 if cart else r1 - a12 * theta_dd), (0.0 if pivot else r2 - a12 * x_dd)
 
 
 def motor_force(drive: Drive, current: float) -> float:
@@ -80,9 +147,36 @@ def quasi_static_current(drive: Drive, voltage: float, x_dot: float) -> float:
     return (voltage - back_emf(drive, x_dot)) / drive.R
 
 
+def clamp(value: float, limit: float) -> float:
+    """``value`` held within +-``limit``; ``limit`` 0 means no limit."""
+    if limit > 0:
+        return max(-limit, min(limit, value))
+    return value
+
+
+def phi(z: float) -> tuple[float, float, float]:
+    """(phi1, phi2, phi3)(z) of exponential integrators: phi_k(z) = sum_j z^j / (j + k)!, without cancellation."""
+    if abs(z) < 0.5:
+        out = []
+        for k, term in ((1, 1.0), (2, 0.5), (3, 1.0 / 6.0)):
+            total = 0.0
+            for j in range(16):  # 0.5^16 / 16! < 1e-17
+                total += term
+                term *= z / (j + k + 1)
+            out.append(total)
+        return out[0], out[1], out[2]
+    p1 = math.expm1(z) / z
+    p2 = (p1 - 1.0) / z
+    return p1, p2, (p2 - 0.5) / z
+
+
 @dataclass
 class PlantState:
-    """The plant's mutable state: mechanics, armature current [A], end-stop contact (-1, 0, +1), time [s]."""
+    """The plant's mutable state: mechanics, armature current [A], end-stop contact (-1, 0, +1), time [s].
+
+    ``stuck``/``pivot_stuck``: the cart / pivot is held at rest by dry friction (or the cart by an end
+    stop); ``current_limited``: the amplifier held the current at its limit in the last substep.
+    """
 
     theta: float
     theta_dot: float
@@ -92,6 +186,9 @@ class PlantState:
     at_stop: int = 0
     t: float = 0.0
     impacts: int = 0
+    stuck: bool = False
+    pivot_stuck: bool = False
+    current_limited: bool = False
 
     @property
     def mech(self) -> State:
@@ -105,51 +202,169 @@ class Plant:
     def __init__(self, p: RigParams, *, theta0: float = 0.0, x0: float = 0.0, max_step: float = 2.5e-4) -> None:
         self.cp = p.cartpole
         self.drive = p.drive
+        self.i_limit = p.driver.current_limit
         self.x_stop = p.track.length / 2.0
         if abs(x0) >= self.x_stop:
             raise ValueError(f"x0 = {x0} m is beyond the end stops (+-{self.x_stop} m)")
         self.max_step = max_step
         self.coef = coefficients(self.cp, self.drive.reflected_mass)
+        self.fr = friction(self.cp)
+        self.cart_dry = self.fr.breakaway > 0
+        self.pivot_dry = self.fr.pivot_coulomb > 0
+        self.kf = motor_force(self.drive, 1.0)  # N per A
+        self.ke = back_emf(self.drive, 1.0)  # V per (m/s)
         self.s = PlantState(theta=theta0, theta_dot=0.0, x=x0, x_dot=0.0)
+        self._phi_cache: dict[float, tuple[float, ...]] = {}
 
-    # -- the dynamics -------------------------------------------------------------------------------
-    def _acc(self, theta: float, theta_dot: float, x_dot: float, force: float) -> tuple[float, float]:
-        """(theta_dd, x_dd), honouring an end stop the cart is pressed against."""
-        theta_dd, x_dd = accelerations(self.coef, theta, theta_dot, x_dot, force)
-        if self.s.at_stop and x_dd * self.s.at_stop > 0:  # still pushing into the stop: the cart stays put
-            return pinned_theta_acceleration(self.coef, theta), 0.0
-        return theta_dd, x_dd
-
-    def _substep(self, h: float, voltage: float, disturbance: float) -> None:
-        """One RK4 step of length h [s]; the force is f0 - kd * x_dot over the step."""
+    # -- stick/slip modes ---------------------------------------------------------------------------
+    def _modes(self, y: Full, voltage: float, disturbance: float) -> tuple[int, int]:
+        """(cart, pivot) modes at state y: 0 held at rest, else the direction of (impending) motion."""
         s = self.s
-        d = self.drive
-        if d.L > 0:
-            # exact exponential response of the armature over h, back-EMF frozen at the start
-            i_ss = quasi_static_current(d, voltage, s.x_dot)
-            tau = d.L / d.R
-            decay = math.exp(-h / tau)
-            i_mean = i_ss + (s.current - i_ss) * tau / h * (1.0 - decay)
-            s.current = i_ss + (s.current - i_ss) * decay
-            f0, kd = motor_force(d, i_mean) + disturbance, 0.0
-        else:
-            f0 = motor_force(d, voltage / d.R) + disturbance
-            kd = motor_force(d, back_emf(d, 1.0) / d.R)  # N per (m/s)
-        th, w, x, v = s.theta, s.theta_dot, s.x, s.x_dot
-        a1, b1 = self._acc(th, w, v, f0 - kd * v)
+        th, w, _, v, i = y
+        cart = 0 if (s.at_stop or self.cart_dry) and v == 0.0 else (_sign(v) or 1)
+        pivot = 0 if self.pivot_dry and w == 0.0 else (_sign(w) or 1)
+        if cart and pivot:
+            return cart, pivot
+        for _ in range(3):  # releasing one may load the other beyond its breakaway
+            force = self._force(voltage, disturbance, v, i)
+            f_hold, t_hold = holding_loads(self.coef, self.fr, th, w, v, force, cart, pivot)
+            changed = False
+            if not cart and abs(f_hold) > self.fr.breakaway and f_hold * s.at_stop <= 0:
+                cart, changed = _sign(f_hold), True
+            if not pivot and abs(t_hold) > self.fr.pivot_coulomb:
+                pivot, changed = _sign(t_hold), True
+            if not changed:
+                break
+        return cart, pivot
+
+    # -- the drive ----------------------------------------------------------------------------------
+    def _force(self, voltage: float, disturbance: float, x_dot: float, current: float) -> float:
+        """Cart force [N]: the motor's (from the current state, or quasi-static when L = 0) plus the disturbance."""
+        if self.drive.L == 0:
+            current = clamp((voltage - self.ke * x_dot) / self.drive.R, self.i_limit)
+        return self.kf * current + disturbance
+
+    def _phis(self, h: float) -> tuple[float, ...]:
+        """exp and phi functions of the electrical pole for a step h, cached (h repeats)."""
+        got = self._phi_cache.get(h)
+        if got is None:
+            z = -h * self.drive.R / self.drive.L
+            p1, p2, p3 = phi(z)
+            e2 = math.exp(0.5 * z)
+            got = (e2, phi(0.5 * z)[0], e2 * e2, p1 - 3.0 * p2 + 4.0 * p3, 2.0 * p2 - 4.0 * p3, 4.0 * p3 - p2)
+            if len(self._phi_cache) > 64:
+                self._phi_cache.clear()
+            self._phi_cache[h] = got
+        return got
+
+    # -- one step in a fixed mode -------------------------------------------------------------------
+    def _step(self, y: Full, h: float, voltage: float, disturbance: float, modes: tuple[int, int]) -> Full:
+        """One ETDRK4 step of length h [s] in fixed stick/slip modes (classical RK4 for the mechanics)."""
+        c, fr, d, lim = self.coef, self.fr, self.drive, self.i_limit
+        cart, pivot = modes
+
+        def mech(th: float, w: float, v: float, i: float) -> tuple[float, float]:
+            return mode_accelerations(c, fr, th, w, v, self._force(voltage, disturbance, v, i), cart, pivot)
+
+        th, w, x, v, i = y
+        a1, b1 = mech(th, w, v, i)
         th2, w2, v2 = th + 0.5 * h * w, w + 0.5 * h * a1, v + 0.5 * h * b1
-        a2, b2 = self._acc(th2, w2, v2, f0 - kd * v2)
+        if d.L > 0:
+            e2, p1h, ez, c1, c23, c4 = self._phis(h)
+            hh = 0.5 * h * p1h
+            n1 = (voltage - self.ke * v) / d.L
+            i2 = clamp(e2 * i + hh * n1, lim)
+        else:
+            i2 = i
+        a2, b2 = mech(th2, w2, v2, i2)
         th3, w3, v3 = th + 0.5 * h * w2, w + 0.5 * h * a2, v + 0.5 * h * b2
-        a3, b3 = self._acc(th3, w3, v3, f0 - kd * v3)
+        if d.L > 0:
+            n2 = (voltage - self.ke * v2) / d.L
+            i3 = clamp(e2 * i + hh * n2, lim)
+        else:
+            i3 = i
+        a3, b3 = mech(th3, w3, v3, i3)
         th4, w4, v4 = th + h * w3, w + h * a3, v + h * b3
-        a4, b4 = self._acc(th4, w4, v4, f0 - kd * v4)
+        if d.L > 0:
+            n3 = (voltage - self.ke * v3) / d.L
+            i4 = clamp(e2 * i2 + hh * (2.0 * n3 - n1), lim)
+        else:
+            i4 = i
+        a4, b4 = mech(th4, w4, v4, i4)
         k = h / 6.0
-        s.theta = th + k * (w + 2.0 * w2 + 2.0 * w3 + w4)
-        s.theta_dot = w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-        s.x = x + k * (v + 2.0 * v2 + 2.0 * v3 + v4)
-        s.x_dot = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-        if d.L == 0:
-            s.current = quasi_static_current(d, voltage, s.x_dot)
+        v_new = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+        if d.L > 0:
+            n4 = (voltage - self.ke * v4) / d.L
+            i_new = clamp(ez * i + h * (c1 * n1 + c23 * (n2 + n3) + c4 * n4), lim)
+        else:
+            i_new = clamp((voltage - self.ke * v_new) / d.R, lim)
+        return (th + k * (w + 2.0 * w2 + 2.0 * w3 + w4), w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
+                x + k * (v + 2.0 * v2 + 2.0 * v3 + v4), v_new, i_new)
+
+    def _crossing(self, y: Full, h: float, voltage: float, disturbance: float, modes: tuple[int, int],
+                  index: int, direction: int) -> float:
+        """The time in (0, h] [s] at which velocity ``y[index]`` (moving in ``direction``) reaches zero.
+
+        Illinois regula falsi on the step length (each trial re-integrates from y), bracketed by a time
+        where the velocity still has its direction and one where it has reached or passed zero; returns
+        the latter end, within 1e-12 h or 1e-13 (m/s, rad/s) of the crossing.
+        """
+        lo, g_lo, hi = 0.0, direction * y[index], h
+        g_hi = direction * self._step(y, h, voltage, disturbance, modes)[index]
+        if g_hi == 0:
+            return h
+        side = 0
+        for _ in range(60):
+            if g_lo > 0 and g_hi < 0:
+                t = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
+                if not lo < t < hi:
+                    t = 0.5 * (lo + hi)
+            else:  # g_lo == 0 (released from rest in this step) or g_hi == 0: halve
+                t = 0.5 * (lo + hi)
+            g = direction * self._step(y, t, voltage, disturbance, modes)[index]
+            if g > 0:
+                lo, g_lo = t, g
+                if side == 1:
+                    g_hi *= 0.5
+                side = 1
+            else:
+                hi, g_hi = t, g
+                if side == -1:
+                    g_lo *= 0.5
+                side = -1
+            if hi - lo <= 1e-12 * h or -1e-13 < g <= 0:
+                break
+        return hi
+
+    # -- the substep --------------------------------------------------------------------------------
+    def _substep(self, h: float, voltage: float, disturbance: float) -> None:
+        """Integrate h [s]: steps in fixed stick/slip modes, split at every velocity zero crossing of a dry joint."""
+        s = self.s
+        y: Full = (s.theta, s.theta_dot, s.x, s.x_dot, s.current)
+        left = h
+        modes = (1, 1)
+        for _ in range(MAX_EVENTS):
+            modes = self._modes(y, voltage, disturbance)
+            new = self._step(y, left, voltage, disturbance, modes)
+            watch = [(idx, d) for idx, d, dry in ((3, modes[0], self.cart_dry), (1, modes[1], self.pivot_dry))
+                     if dry and d and d * new[idx] <= 0]
+            if not watch:
+                y = new
+                break
+            t_cross, idx = min((self._crossing(y, left, voltage, disturbance, modes, i, d), i) for i, d in watch)
+            y = self._step(y, t_cross, voltage, disturbance, modes)
+            y = (*y[:idx], 0.0, *y[idx + 1:])  # type: ignore[assignment]
+            left -= t_cross
+            if left <= 1e-15:
+                modes = self._modes(y, voltage, disturbance)
+                break
+        else:  # too many mode changes in one substep (a numerical pathology): finish it in the last mode
+            y = self._step(y, left, voltage, disturbance, modes)
+        th, w, x, v, i = y
+        wanted = i if self.drive.L > 0 else (voltage - self.ke * v) / self.drive.R
+        s.current_limited = self.i_limit > 0 and abs(wanted) >= self.i_limit
+        s.theta, s.theta_dot, s.x, s.x_dot, s.current = th, w, x, v, i
+        s.stuck, s.pivot_stuck = modes[0] == 0 and v == 0.0, modes[1] == 0 and w == 0.0
         s.t += h
         self._end_stops()
 

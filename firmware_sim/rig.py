@@ -107,7 +107,7 @@ class Rig:
         """Advance to ``now``, run the driver's watchdog and send every frame that is due."""
         self.advance_to(now)
         s = self.plant.s
-        self.driver_node.tick(now, s.current, s.at_stop)
+        self.driver_node.tick(now, s.current, s.at_stop, s.current_limited)
         if self.encoder_node.tick(now, s.x, s.theta):
             if self.faults is not None:
                 self.faults.on_period()
