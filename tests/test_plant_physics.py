@@ -131,6 +131,18 @@ def test_a_cart_stuck_under_a_falling_pendulum_breaks_away_when_the_reaction_exc
     assert out[moved[0] - 1, 1] > 0.05  # the pendulum had fallen further before the cart let go
 
 
+def test_at_an_end_stop_a_sticky_cart_leaves_only_when_pulled_away_harder_than_stiction():
+    p = rig("cartpole.coulomb=1.0", "cartpole.stiction=1.5", "cartpole.pivot_damping=0.01")
+    pl = Plant(p, x0=0.3, theta0=HANGING)
+    run(pl, 0.5, voltage=10.0)
+    run(pl, 3.0)  # the swing the impact started dies down
+    assert pl.s.at_stop == 1 and pl.s.stuck
+    run(pl, 1.0, voltage=-1.4 / p.drive.force_per_volt)
+    assert pl.s.x == p.track.length / 2 and pl.s.stuck
+    run(pl, 0.3, voltage=-1.7 / p.drive.force_per_volt)
+    assert pl.s.at_stop == 0 and pl.s.x_dot < 0
+
+
 # -- pivot friction --------------------------------------------------------------------------------------
 
 def swing_peaks(out: np.ndarray) -> np.ndarray:
