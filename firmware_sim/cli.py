@@ -7,7 +7,6 @@ Exit codes: 0 normal end, 2 usage or configuration errors (bad parameters, a bus
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections.abc import Sequence
@@ -22,6 +21,7 @@ from hil.cli.args import (
     add_params_arguments,
     add_tuning_arguments,
     bus_options_from_args,
+    dumps_json,
     finite,
     install_stop_signals,
     params_from_args,
@@ -100,7 +100,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     s = rig.plant.s
     out = {"seconds": time.perf_counter() - wall0, "stopped_by": stop[0] if stop else "duration", **rig.stats(),
            "final": {"theta_rad": s.theta, "x_m": s.x, "at_end_stop": s.at_stop}}
-    print(json.dumps(out, indent=2) if args.json else
+    print(dumps_json(out) if args.json else
           f"firmware-sim: {out['seconds']:.1f} s, sent {out['sent']}, received {out['received']}, "
           f"theta {s.theta:.4f} rad, x {s.x:.4f} m, end-stop impacts {s.impacts}")
     return EXIT_OK

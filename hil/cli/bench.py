@@ -5,7 +5,6 @@ not permit)."""
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -17,6 +16,7 @@ from hil.cli.args import (
     add_bus_arguments,
     add_params_arguments,
     add_tuning_arguments,
+    dumps_json,
     positive,
 )
 from hil.cli.args import tuning_from_args as run_tuning_from_args
@@ -152,7 +152,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.plot:
         plot(results, args.plot)
     if args.json:
-        print(json.dumps(report, indent=1, default=float))
+        print(dumps_json(report, indent=1))
     else:
         print(table(results))
         for r in results:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 from hil.cli.args import (
@@ -12,6 +11,7 @@ from hil.cli.args import (
     add_bus_arguments,
     add_params_arguments,
     bus_options_from_args,
+    dumps_json,
     params_from_args,
     positive,
 )
@@ -44,5 +44,5 @@ def cmd_check(args: argparse.Namespace) -> int:
     from hil.app.check import format_report, run_check
 
     report = run_check(params_from_args(args), check_options_from_args(args))
-    print(json.dumps(report, indent=2, default=str) if args.json else format_report(report))
+    print(dumps_json(report) if args.json else format_report(report))
     return EXIT_OK if report["ok"] else EXIT_NOT_BALANCED

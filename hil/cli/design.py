@@ -7,7 +7,7 @@ import argparse
 import json
 from typing import Any
 
-from hil.cli.args import EXIT_OK, add_params_arguments, floats, params_from_args, positive
+from hil.cli.args import EXIT_OK, add_params_arguments, dumps_json, floats, params_from_args, positive
 from hil.errors import HilError
 from hil.params import INPUT_KINDS, RigParams
 
@@ -68,7 +68,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     rep["transfer_functions"] = tfs
     rep["params"] = p.name
     if args.json:
-        print(json.dumps(rep, indent=2))
+        print(dumps_json(rep))
         return EXIT_OK
     print(f"design for {p.name}: {rep['input']} input [{rep['input_unit']}], {rep['rate_hz']:g} Hz")
     print(f"states: {', '.join(rep['states'])}; outputs: {', '.join(rep['outputs'])}")

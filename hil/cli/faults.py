@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
-from hil.cli.args import EXIT_NOT_BALANCED, EXIT_OK, add_params_arguments, params_from_args
+from hil.cli.args import EXIT_NOT_BALANCED, EXIT_OK, add_params_arguments, dumps_json, params_from_args
 
 
 def register(sub: Any) -> argparse.ArgumentParser:
@@ -26,5 +25,5 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
     p = params_from_args(args)
     rows = run_all(p, make_design(p, kind="voltage"), seed=args.seed)
-    print(json.dumps(rows, indent=2, default=str) if args.json else markdown(rows))
+    print(dumps_json(rows) if args.json else markdown(rows))
     return EXIT_OK if all(r["ok"] and r["records_complete"] for r in rows) else EXIT_NOT_BALANCED

@@ -1,9 +1,13 @@
-"""Printing a run's summary (``hil sim``, ``hil run``): JSON, or the fields people read first."""
+"""Printing a run's summary (``hil sim``, ``hil run``): JSON (valid: NaN as null, :func:`dumps_json`), or the
+fields people read first."""
 
 from __future__ import annotations
 
-import json
 from typing import Any
+
+from hil.cli.args import dumps_json
+
+__all__ = ["SUMMARY_KEYS", "dumps_json", "print_summary"]
 
 SUMMARY_KEYS = ("balanced", "final_mode", "reason", "settle_time_s", "max_abs_theta_rad", "max_abs_x_m",
                 "final_theta_rad", "final_x_m", "max_abs_voltage_v", "cycles", "deadline_misses", "sim_seconds",
@@ -13,7 +17,7 @@ SUMMARY_KEYS = ("balanced", "final_mode", "reason", "settle_time_s", "max_abs_th
 def print_summary(summary: dict[str, Any], as_json: bool) -> None:
     """The summary as JSON, or a line per field of :data:`SUMMARY_KEYS` present, compute times and errors."""
     if as_json:
-        print(json.dumps(summary, indent=2, default=str))
+        print(dumps_json(summary))
         return
     for k in SUMMARY_KEYS:
         if k in summary:

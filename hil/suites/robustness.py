@@ -28,7 +28,6 @@ number, dropped when below the rate), so a higher rate loses a superset of the f
 from __future__ import annotations
 
 import itertools
-import json
 import math
 import sys
 import time
@@ -279,7 +278,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     Exit 0 when every required point holds, 1 when one does not, 2 on a usage or parameter error.
     """
-    from hil.cli.args import EXIT_USAGE, Parser, add_params_arguments, params_from_args, positive
+    from hil.cli.args import EXIT_USAGE, Parser, add_params_arguments, dumps_json, params_from_args, positive
 
     ap = Parser(prog="python3 -m hil.suites.robustness",
                 description="Sweep encoder loss, delay and model mismatch to where the balance breaks.")
@@ -295,7 +294,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"hil.suites.robustness: error: {err}", file=sys.stderr)
         return EXIT_USAGE
     if args.json:
-        print(json.dumps(result, indent=2, default=str))
+        print(dumps_json(result))
     else:
         print(markdown(result))
         print(f"\n{len(result['runs'])} lock-step runs of {result['duration_s']:g} s at {result['rate_hz']:g} Hz, "
