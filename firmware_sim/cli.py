@@ -21,9 +21,12 @@ from hil.cli.args import (
     add_params_arguments,
     add_tuning_arguments,
     bus_options_from_args,
+    check_output_path,
+    check_x0,
     dumps_json,
     finite,
     install_stop_signals,
+    non_negative,
     params_from_args,
     positive,
     tuning_from_args,
@@ -43,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--x0", type=finite, default=0.0, help="initial cart position [m]")
     p.add_argument("--duration", type=positive, default=None, help="seconds to run (default: until SIGINT)")
     p.add_argument("--seed", type=int, default=0, help="random seed (disturbances)")
-    p.add_argument("--disturbance", type=finite, default=0.0, help="random force on the cart, std [N]")
+    p.add_argument("--disturbance", type=non_negative, default=0.0, help="random force on the cart, std [N]")
     p.add_argument("--json", action="store_true", help="print the final counters as JSON")
     p.add_argument("--stall-gap", type=positive, default=0.005, metavar="S",
                    help="a gap over this between the rig's own clock reads is a stall of the simulating host: "
@@ -65,14 +68,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = install_stop_signals()
     clock = RealClock()
     recorder = None
-    if args.frame_log:
-        from hil.transport.records import FrameRecorder
-
-        recorder = FrameRecorder()
     try:
+        if args.frame_log:
+            check_output_path("--frame-log", args.frame_log)
         p = params_from_args(args)
+        check_x0(args.x0, p)
         faults = faults_from_args(args)
         tuning = tuning_from_args(args, base=Tuning())  # hil run's reading of --timer-slack-ns/--fifo/--cpu
+        if args.frame_log:
+            from hil.transport.records import FrameRecorder
+
+            recorder = FrameRecorder()
         io = open_frame_io(bus_options_from_args(args), clock.now, accept=rig_ids(default_codec()),
                            listener=recorder)
     except HilError as err:

@@ -60,7 +60,7 @@ def test_sim_exit_code_1_when_not_balanced(capsys):
         (["sim", "--params", "nope"], "neither a preset"),
         (["sim", "--set", "cartpole.M=-1"], "cartpole.M"),
         (["design", "--q", "1,2,3"], "expected 4"),
-        (["sim", "--duration", "-1"], "positive"),
+        (["sim", "--duration", "-1"], "argument --duration"),
         (["run", "-i", "socketcan", "-c", "no-such-can9", "--ignore-config", "--duration", "1"], "cannot open CAN bus"),
         (["run", "--ignore-config", "--duration", "1"], "no --interface"),
         (["frobnicate"], "invalid choice"),

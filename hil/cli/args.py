@@ -273,6 +273,17 @@ def check_output_path(option: str, path: str | os.PathLike[str], suffixes: Colle
                            f"use one of {', '.join(sorted(suffixes))}")
 
 
+def check_run_outputs(args: argparse.Namespace) -> None:
+    """:func:`check_output_path` on ``--telemetry``, ``--plot`` and ``--trace`` where given (``hil sim``,
+    ``hil run``, ``hil bench``): before a bus opens or a run starts."""
+    if getattr(args, "telemetry", None):
+        check_output_path("--telemetry", args.telemetry)
+    if getattr(args, "plot", None):
+        check_output_path("--plot", args.plot, plot_suffixes())
+    if getattr(args, "trace", None):
+        check_output_path("--trace", args.trace, trace_suffixes(), gzip_ok=True)
+
+
 def check_loop_rate(rate: float, source: str) -> None:
     """:class:`HilError` unless the loop rate [Hz] is within what the bus carries
     (:data:`MIN_LOOP_RATE_HZ`..:data:`MAX_LOOP_RATE_HZ`); ``source`` names the option or parameter."""

@@ -16,6 +16,8 @@ from hil.cli.args import (
     add_bus_arguments,
     add_params_arguments,
     add_tuning_arguments,
+    check_loop_rate,
+    check_run_outputs,
     dumps_json,
     positive,
 )
@@ -123,6 +125,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.cycles is not None and args.cycles < 10:
         print("hil bench: error: --cycles must be at least 10", file=sys.stderr)
         return EXIT_USAGE
+    check_run_outputs(args)
+    if not args.sweep:
+        check_loop_rate(args.rate, "--rate")
     cases = build_cases(args)
     results = []
     for case in cases:

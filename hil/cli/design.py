@@ -7,7 +7,7 @@ import argparse
 import json
 from typing import Any
 
-from hil.cli.args import EXIT_OK, add_params_arguments, dumps_json, floats, params_from_args, positive
+from hil.cli.args import EXIT_OK, add_params_arguments, check_loop_rate, dumps_json, floats, params_from_args, positive
 from hil.errors import HilError
 from hil.params import INPUT_KINDS, RigParams
 
@@ -38,6 +38,10 @@ def design_from_args(args: argparse.Namespace, p: RigParams, kind: str | None = 
         if args.rate and abs(1.0 / d.dt - args.rate) > 1e-9:
             raise HilError(f"design {args.design} is for {1.0 / d.dt:g} Hz, not --rate {args.rate:g}")
         return d
+    if args.rate is not None:
+        check_loop_rate(args.rate, "--rate")
+    else:
+        check_loop_rate(p.control.rate, "control.rate")
     return make_design(p, kind=kind or getattr(args, "input", None), rate=args.rate, q=args.q, r=args.r)
 
 

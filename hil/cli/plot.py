@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from hil.cli.args import EXIT_OK
+from hil.cli.args import EXIT_OK, check_output_path, plot_suffixes
 from hil.errors import HilError
 
 
@@ -23,6 +23,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from hil.app.plot import plot_run
     from hil.node.telemetry import read_csv
 
+    check_output_path("--output", args.output, plot_suffixes())
     try:
         data = read_csv(args.telemetry)
     except (OSError, ValueError, StopIteration) as err:

@@ -12,6 +12,7 @@ from hil.cli.args import (
     add_params_arguments,
     add_tuning_arguments,
     bus_options_from_args,
+    check_run_outputs,
     install_stop_signals,
     params_from_args,
     positive,
@@ -54,6 +55,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """``hil run``."""
     from hil.app.run import run_controller
 
+    check_run_outputs(args)
     p = params_from_args(args)
     d = design_from_args(args, p, "voltage")
     opts = run_options_from_args(args)

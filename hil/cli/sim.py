@@ -9,14 +9,19 @@ from firmware_sim.faults import add_fault_arguments, faults_from_args
 from hil.cli.args import (
     EXIT_NOT_BALANCED,
     EXIT_OK,
+    MAX_SIM_DURATION_S,
     add_params_arguments,
+    check_run_outputs,
+    check_x0,
     finite,
     install_stop_signals,
+    non_negative,
+    number_in,
     params_from_args,
-    positive,
 )
 from hil.cli.design import add_design_arguments, design_from_args
 from hil.cli.report import print_summary
+from hil.errors import HilError
 
 
 def register(sub: Any) -> argparse.ArgumentParser:
@@ -24,12 +29,13 @@ def register(sub: Any) -> argparse.ArgumentParser:
     s = sub.add_parser("sim", help="rig + controller in one process on python-can's virtual bus")
     add_params_arguments(s)
     add_design_arguments(s)
-    s.add_argument("--duration", type=positive, default=5.0, help="simulated seconds (default 5)")
+    s.add_argument("--duration", type=number_in(1e-3, MAX_SIM_DURATION_S, " s"), default=5.0,
+                   help="simulated seconds (default 5, at most a day)")
     s.add_argument("--theta0", type=finite, default=0.2, help="initial pendulum angle from upright [rad]")
     s.add_argument("--x0", type=finite, default=0.0, help="initial cart position [m]")
     s.add_argument("--lockstep", action="store_true", help="simulated clock: deterministic, as fast as the CPU")
     s.add_argument("--seed", type=int, default=0, help="random seed (disturbances)")
-    s.add_argument("--disturbance", type=finite, default=0.0, help="random force on the cart, std [N]")
+    s.add_argument("--disturbance", type=non_negative, default=0.0, help="random force on the cart, std [N]")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.add_argument("--plot", metavar="FILE.png", help="plot theta, x, V and the estimate against the truth")
     s.add_argument("--trace", metavar="FILE", help="CAN trace (python-can logger; suffix .log/.asc/.blf)")
@@ -46,12 +52,19 @@ def cmd_sim(args: argparse.Namespace) -> int:
     """``hil sim``."""
     from hil.app.sim import SimConfig, run_sim
 
+    check_run_outputs(args)
     p = params_from_args(args)
+    check_x0(args.x0, p)
+    faults = faults_from_args(args)
+    for f in faults:
+        if f.start >= args.duration:
+            raise HilError(f"fault {f.name} starts at {f.start:g} s, after the run's end (--duration "
+                           f"{args.duration:g} s): it would never start")
     d = design_from_args(args, p, "voltage")
     rate = 1.0 / d.dt
     stop_reason = install_stop_signals()
     cfg = SimConfig(duration=args.duration, theta0=args.theta0, x0=args.x0, rate=rate, lockstep=args.lockstep,
-                    seed=args.seed, disturbance=args.disturbance, trace=args.trace, faults=faults_from_args(args),
+                    seed=args.seed, disturbance=args.disturbance, trace=args.trace, faults=faults,
                     hold=args.hold, recover=args.recover)
     result = run_sim(p, d, cfg, should_stop=lambda: bool(stop_reason))
     if stop_reason:
