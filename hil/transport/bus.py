@@ -7,6 +7,8 @@ Every command and suite opens its buses through :func:`hil.transport.open_frame_
 from __future__ import annotations
 
 import ast
+import inspect
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -54,6 +56,43 @@ def parse_bus_kwargs(items: Sequence[str]) -> dict[str, Any]:
     return out
 
 
+_READS_KWARGS = re.compile(r"kwargs\s*(\.get|\.pop|\[)|in\s+kwargs")
+
+
+def check_bus_kwargs(interface: str | None, kwargs: dict[str, Any]) -> None:
+    """:class:`BusError` for a ``--bus-kwargs`` key the backend would silently ignore.
+
+    python-can backends take ``**kwargs`` and drop what they do not know, so ``foo=bar`` would pass
+    unnoticed. A key is refused when it is neither a named parameter of the backend's ``__init__`` (or
+    of ``BusABC``'s) nor read from ``kwargs`` by a backend that reads arbitrary keys (pcan, kvaser, ...:
+    then every key is let through). Unknown or unloadable interfaces are left to ``can.Bus``.
+    """
+    if not kwargs or interface is None:
+        return
+    try:
+        from can.interface import _get_class_for_interface
+
+        cls = _get_class_for_interface(interface)
+    except Exception:  # can.Bus reports a bad interface with its own message
+        return
+    known: set[str] = {"timing", "auto_reset"}  # read by can.util / can.Bus itself
+    for klass in cls.__mro__:
+        init = klass.__dict__.get("__init__")
+        if init is None or klass is object:
+            continue
+        try:
+            if _READS_KWARGS.search(inspect.getsource(init)):
+                return
+        except (OSError, TypeError):
+            return
+        known.update(n for n, prm in inspect.signature(init).parameters.items()
+                     if prm.kind not in (prm.VAR_KEYWORD, prm.VAR_POSITIONAL))
+    unknown = sorted(set(kwargs) - known)
+    if unknown:
+        raise BusError(f"--bus-kwargs {', '.join(unknown)}: not an argument of interface {interface} "
+                       f"(it takes {', '.join(sorted(known - {'self'}))})")
+
+
 def open_bus(options: BusOptions, *, can_filters: list[dict[str, int]] | None = None,
              receive_own_messages: bool = False) -> can.BusABC:
     """Open a python-can bus; :class:`BusError` with a clear message when it cannot be had.
@@ -78,6 +117,7 @@ def open_bus(options: BusOptions, *, can_filters: list[dict[str, int]] | None = 
     config["receive_own_messages"] = receive_own_messages
     if options.interface is None and options.ignore_config:
         raise BusError("no --interface given (and --ignore-config forbids python-can's config files)")
+    check_bus_kwargs(options.interface, options.kwargs)
     try:
         return can.Bus(ignore_config=options.ignore_config, **config)
     except (can.CanError, OSError, ValueError, ImportError, NotImplementedError, TypeError) as err:
