@@ -29,6 +29,7 @@ from hil.cli.args import (
     non_negative,
     params_from_args,
     positive,
+    run_with_closed_pipe_ok,
     tuning_from_args,
 )
 from hil.errors import HilError
@@ -65,6 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``firmware-sim``."""
     args = build_parser().parse_args(argv)
+    return run_with_closed_pipe_ok(lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
     stop = install_stop_signals()
     clock = RealClock()
     recorder = None

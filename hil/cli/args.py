@@ -299,6 +299,22 @@ def check_x0(x0: float, p: params_mod.RigParams, option: str = "--x0") -> None:
         raise HilError(f"{option} {x0:g} m is not inside the end stops (+-{stop:g} m, track.length/2)")
 
 
+# -- stdout ----------------------------------------------------------------------------------------
+
+def run_with_closed_pipe_ok(run: Callable[[], int]) -> int:
+    """``run()``'s exit code, and stdout flushed; when the reader of stdout has gone (``hil design | head
+    -1``), no BrokenPipeError traceback: stdout goes to devnull (so the interpreter's final flush does not
+    fail again, as Python's signal docs recommend) and the code is still the command's (0 if it had none)."""
+    code = EXIT_OK
+    try:
+        code = run()
+        sys.stdout.flush()
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    return code
+
+
 # -- signals ---------------------------------------------------------------------------------------
 
 def install_stop_signals() -> list[str]:

@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from hil.cli import bench, check, design, faults, plot, run, sim
-from hil.cli.args import EXIT_USAGE, Parser
+from hil.cli.args import EXIT_USAGE, Parser, run_with_closed_pipe_ok
 from hil.errors import HilError
 
 SUBCOMMANDS = (design, sim, run, faults, bench, check, plot)
@@ -31,11 +31,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``hil``."""
     args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except HilError as err:
-        print(f"hil {args.command}: error: {err}", file=sys.stderr)
-        return EXIT_USAGE
+
+    def run() -> int:
+        try:
+            return args.func(args)
+        except HilError as err:
+            print(f"hil {args.command}: error: {err}", file=sys.stderr)
+            return EXIT_USAGE
+
+    return run_with_closed_pipe_ok(run)
 
 
 if __name__ == "__main__":  # pragma: no cover
