@@ -7,7 +7,6 @@ Exit codes: 0 normal end, 2 usage or configuration errors (bad parameters, a bus
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections.abc import Sequence
@@ -22,10 +21,15 @@ from hil.cli.args import (
     add_params_arguments,
     add_tuning_arguments,
     bus_options_from_args,
+    check_output_path,
+    check_x0,
+    dumps_json,
     finite,
     install_stop_signals,
+    non_negative,
     params_from_args,
     positive,
+    run_with_closed_pipe_ok,
     tuning_from_args,
 )
 from hil.errors import HilError
@@ -43,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--x0", type=finite, default=0.0, help="initial cart position [m]")
     p.add_argument("--duration", type=positive, default=None, help="seconds to run (default: until SIGINT)")
     p.add_argument("--seed", type=int, default=0, help="random seed (disturbances)")
-    p.add_argument("--disturbance", type=finite, default=0.0, help="random force on the cart, std [N]")
+    p.add_argument("--disturbance", type=non_negative, default=0.0, help="random force on the cart, std [N]")
     p.add_argument("--json", action="store_true", help="print the final counters as JSON")
     p.add_argument("--stall-gap", type=positive, default=0.005, metavar="S",
                    help="a gap over this between the rig's own clock reads is a stall of the simulating host: "
@@ -62,17 +66,24 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``firmware-sim``."""
     args = build_parser().parse_args(argv)
+    return run_with_closed_pipe_ok(lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
     stop = install_stop_signals()
     clock = RealClock()
     recorder = None
-    if args.frame_log:
-        from hil.transport.records import FrameRecorder
-
-        recorder = FrameRecorder()
     try:
+        if args.frame_log:
+            check_output_path("--frame-log", args.frame_log)
         p = params_from_args(args)
+        check_x0(args.x0, p)
         faults = faults_from_args(args)
         tuning = tuning_from_args(args, base=Tuning())  # hil run's reading of --timer-slack-ns/--fifo/--cpu
+        if args.frame_log:
+            from hil.transport.records import FrameRecorder
+
+            recorder = FrameRecorder()
         io = open_frame_io(bus_options_from_args(args), clock.now, accept=rig_ids(default_codec()),
                            listener=recorder)
     except HilError as err:
@@ -100,7 +111,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     s = rig.plant.s
     out = {"seconds": time.perf_counter() - wall0, "stopped_by": stop[0] if stop else "duration", **rig.stats(),
            "final": {"theta_rad": s.theta, "x_m": s.x, "at_end_stop": s.at_stop}}
-    print(json.dumps(out, indent=2) if args.json else
+    print(dumps_json(out) if args.json else
           f"firmware-sim: {out['seconds']:.1f} s, sent {out['sent']}, received {out['received']}, "
           f"theta {s.theta:.4f} rad, x {s.x:.4f} m, end-stop impacts {s.impacts}")
     return EXIT_OK

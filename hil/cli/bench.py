@@ -5,7 +5,6 @@ not permit)."""
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -17,6 +16,9 @@ from hil.cli.args import (
     add_bus_arguments,
     add_params_arguments,
     add_tuning_arguments,
+    check_loop_rate,
+    check_run_outputs,
+    dumps_json,
     positive,
 )
 from hil.cli.args import tuning_from_args as run_tuning_from_args
@@ -123,6 +125,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.cycles is not None and args.cycles < 10:
         print("hil bench: error: --cycles must be at least 10", file=sys.stderr)
         return EXIT_USAGE
+    check_run_outputs(args)
+    if not args.sweep:
+        check_loop_rate(args.rate, "--rate")
     cases = build_cases(args)
     results = []
     for case in cases:
@@ -152,7 +157,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.plot:
         plot(results, args.plot)
     if args.json:
-        print(json.dumps(report, indent=1, default=float))
+        print(dumps_json(report, indent=1))
     else:
         print(table(results))
         for r in results:
