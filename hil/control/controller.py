@@ -29,6 +29,11 @@ from hil.control.monitor import InnovationMonitor, SampleGate
 from hil.params import RigParams
 
 
+def _no_timer() -> float:
+    """The timer of an untimed update: every stage takes 0 s."""
+    return 0.0
+
+
 class Mode(enum.IntEnum):
     """Controller states (values match the heartbeat's NodeState where they overlap)."""
 
@@ -318,15 +323,11 @@ class Controller:
         read_time``, the moment the read ended), supervise, control, and predict with the command. With
         ``timer`` (a CPU clock [s]; ``started``: its reading when the update began, if the caller has it)
         the two stages' durations are kept in ``stage_times`` (estimate and supervise; control and
-        predict) and the end in ``stage_end``. This is the one cycle: production and tests both run it.
+        predict) and the end in ``stage_end``; without one they are 0. This is the one cycle, one path:
+        production and tests both run it.
         """
         if timer is None:
-            self.catch_up(t, dt)
-            self.estimate(r, t + read_time)
-            self.supervise(t, r)
-            cmd = self.control()
-            self.finish()
-            return cmd
+            timer = _no_timer
         c0 = timer() if started is None else started
         self.catch_up(t, dt)
         self.estimate(r, t + read_time)
