@@ -1,0 +1,116 @@
+"""``hil sweep``: a sweep of lock-step runs from a TOML file, on a process pool or a Dask cluster."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+from hil.cli.args import EXIT_NOT_BALANCED, EXIT_OK, check_output_path, dumps_json, int_in, plot_suffixes
+
+EXIT_INTERRUPTED = 130  # a stop signal ended the sweep before its last run (the rows so far are kept)
+
+
+def register(sub: Any) -> argparse.ArgumentParser:
+    """Add ``sweep`` to ``hil``'s subparsers."""
+    s = sub.add_parser("sweep", help="many lock-step runs from a sweep file, on local cores or a Dask cluster",
+                       description="Run every point of SPEC (TOML: [sweep], [grid], [random]; see hil/sweep/spec.py) "
+                                   "and stream one CSV row per run to -o.")
+    s.add_argument("spec", metavar="SPEC.toml", help="the sweep file")
+    s.add_argument("-o", "--output", metavar="ROWS.csv", required=True, help="rows, written as runs finish")
+    where = s.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int_in(1, 1024), default=None,
+                       help="local worker processes (default: the cores available; 1 runs in this process)")
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask distributed scheduler")
+    s.add_argument("--resume", action="store_true", help="continue the sweep in -o: run only what it lacks")
+    s.add_argument("--limit", type=int_in(1, 10**7), default=None, help="run at most this many (new) runs")
+    s.add_argument("--plot", metavar="FILE.png", help="success rate per swept axis, settle-time histogram")
+    s.add_argument("--json", action="store_true", help="print the summary as JSON")
+    s.add_argument("--dry-run", action="store_true", help="check the sweep and print its runs; run nothing")
+    s.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+    s.set_defaults(func=cmd_sweep)
+    return s
+
+
+class ProgressLine:
+    """``sweep NAME: 37/120 runs, 2.3 runs/s, 36 s left, 1 failed`` on stderr, at most every 0.5 s;
+    only when stderr is a terminal (and not ``--quiet``)."""
+
+    def __init__(self, name: str, enabled: bool) -> None:
+        self.name, self.enabled, self._last, self._first = name, enabled, 0.0, None
+        self._width = 0
+
+    def __call__(self, done: int, total: int, failed: int, elapsed: float) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if self._first is None:
+            self._first = done
+        if done < total and now - self._last < 0.5:
+            return
+        self._last = now
+        new = done - self._first
+        rate = new / elapsed if elapsed > 0 and new else 0.0
+        left = f"{(total - done) / rate:.0f} s left" if rate > 0 else "time left unknown"
+        text = f"sweep {self.name}: {done}/{total} runs, {rate:.2f} runs/s, {left}, {failed} failed"
+        sys.stderr.write("\r" + text.ljust(self._width))
+        self._width = len(text)
+        if done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    def end(self) -> None:
+        if self.enabled and self._width:
+            sys.stderr.write("\n")
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """``hil sweep``: exit 0 when every run finished without an error, 1 when some raised, 130 when a signal
+    stopped the sweep (its rows so far are in -o; ``--resume`` continues it)."""
+    from hil.sweep import report, spec
+    from hil.sweep.backends import make_backend
+    from hil.sweep.engine import run_sweep
+    from hil.sweep.execute import check_runs, columns_of
+    from hil.sweep.store import RowWriter
+
+    sweep = spec.load(args.spec)
+    kinds = {r.kind for r in sweep.runs}
+    if len(kinds) > 1:
+        raise spec.SweepError(f"{args.spec}: runs of several kinds ({', '.join(sorted(kinds))}) in one file")
+    check_runs(sweep.runs)
+    check_output_path("-o", args.output, {".csv"})
+    if args.plot:
+        check_output_path("--plot", args.plot, plot_suffixes())
+    columns = columns_of(sweep.runs[0].kind, sweep.axes)
+    if args.dry_run:
+        for r in sweep.runs:
+            print(r.run_id, dict(r.point), f"seed {r.seed}")
+        print(f"{len(sweep.runs)} runs; columns: {', '.join(columns)}")
+        return EXIT_OK
+    writer = RowWriter(args.output, columns, resume=args.resume)
+    progress = ProgressLine(sweep.name, enabled=not args.quiet and sys.stderr.isatty())
+    try:
+        backend = make_backend(args.workers, args.scheduler)
+    except BaseException:
+        writer.close()
+        raise
+    res = run_sweep(sweep, backend, writer, progress=progress, limit=args.limit)
+    progress.end()
+    summary = report.summarize(res.rows, sweep.axes)
+    out = {"sweep": sweep.name, "runs": res.total, "done": len(res.rows), "partial": res.partial,
+           "stopped_by": res.stopped_by or None, "resumed": res.resumed, "failed_runs": res.failed,
+           "backend": res.backend, "workers": res.workers, "wall_s": res.wall_s, "output": args.output,
+           "summary": summary}
+    if args.plot and res.rows:
+        report.plot(res.rows, sweep.axes, args.plot, title=f"hil sweep {sweep.name}: {len(res.rows)} runs")
+    if args.json:
+        print(dumps_json(out))
+    else:
+        print(report.markdown(summary))
+        state = f"PARTIAL ({res.stopped_by}): " if res.stopped_by else ("PARTIAL: " if res.partial else "")
+        print(f"\n{state}{len(res.rows)}/{res.total} runs ({res.resumed} resumed), {len(res.failed)} failed, "
+              f"{res.wall_s:.1f} s on {res.backend} ({res.workers} workers); rows in {args.output}")
+    if res.stopped_by:
+        return EXIT_INTERRUPTED
+    return EXIT_NOT_BALANCED if res.failed else EXIT_OK
