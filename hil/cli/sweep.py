@@ -97,13 +97,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise
     res = run_sweep(sweep, backend, writer, progress=progress, limit=args.limit)
     progress.end()
-    summary = report.summarize(res.rows, sweep.axes)
+    summary = report.summarize(res.rows, sweep.axes, sweep.random_axes)
     out = {"sweep": sweep.name, "runs": res.total, "done": len(res.rows), "partial": res.partial,
            "stopped_by": res.stopped_by or None, "resumed": res.resumed, "failed_runs": res.failed,
            "backend": res.backend, "workers": res.workers, "wall_s": res.wall_s, "output": args.output,
            "summary": summary}
     if args.plot and res.rows:
-        report.plot(res.rows, sweep.axes, args.plot, title=f"hil sweep {sweep.name}: {len(res.rows)} runs")
+        report.plot(res.rows, sweep.axes, args.plot, title=f"hil sweep {sweep.name}: {len(res.rows)} runs",
+                    binned_axes=sweep.random_axes)
     if args.json:
         print(dumps_json(out))
     else:

@@ -53,11 +53,15 @@ def by_axis(rows: Sequence[dict[str, Any]], axes: Sequence[str]) -> dict[str, li
     return out
 
 
-def summarize(rows: Sequence[dict[str, Any]], axes: Sequence[str]) -> dict[str, Any]:
-    """All rows pooled, and per axis value (random axes with more than 12 distinct values in 6 bins)."""
-    table = by_axis(rows, [a for a in axes if _distinct(rows, a) <= 12])
-    binned = {a: _binned(rows, a) for a in axes if _distinct(rows, a) > 12}
-    return {"all": _stats(rows), "by_axis": table, "binned": binned}
+def summarize(rows: Sequence[dict[str, Any]], axes: Sequence[str], binned_axes: Sequence[str] = ()) -> dict[str, Any]:
+    """All rows pooled, and per axis value; ``binned_axes`` (random draws) and axes with more than 12
+    distinct values in 6 equal bins."""
+    to_bin = [a for a in axes if a in binned_axes or _distinct(rows, a) > 12]
+    table = by_axis(rows, [a for a in axes if a not in to_bin])
+    binned = {a: _binned(rows, a) for a in to_bin}
+    worst = [{"run": r["run"], **{a: r.get(a) for a in axes}, "outcome": r.get("error") or r.get("outcome")}
+             for r in rows if r.get("error") or r.get("balanced") is not True]
+    return {"all": _stats(rows), "by_axis": table, "binned": binned, "not_balanced": worst}
 
 
 def _distinct(rows: Sequence[dict[str, Any]], axis: str) -> int:
@@ -106,10 +110,24 @@ def markdown(summary: dict[str, Any]) -> str:
         out.append("")
     out.append(head.format(axis="all runs"))
     out.append(line("all", summary["all"]))
+    worst = summary.get("not_balanced", [])
+    if worst:
+        out.append(f"\nnot balanced ({len(worst)}; the first {min(len(worst), MAX_LISTED)}):")
+        for w in worst[:MAX_LISTED]:
+            point = ", ".join(f"{k}={_short(v)}" for k, v in w.items() if k not in ("run", "outcome"))
+            out.append(f"- run {w['run']} ({point or 'base'}): {w['outcome']}")
     return "\n".join(out)
 
 
-def plot(rows: Sequence[dict[str, Any]], axes: Sequence[str], path: str, *, title: str = "") -> None:
+MAX_LISTED = 10
+
+
+def _short(v: Any) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def plot(rows: Sequence[dict[str, Any]], axes: Sequence[str], path: str, *, title: str = "",
+         binned_axes: Sequence[str] = ()) -> None:
     """Success rate against each numeric swept axis, and the histogram of settle times, to ``path``."""
     import matplotlib
 
@@ -119,9 +137,16 @@ def plot(rows: Sequence[dict[str, Any]], axes: Sequence[str], path: str, *, titl
     numeric = [a for a in axes if all(isinstance(r.get(a), (int, float)) and not isinstance(r.get(a), bool)
                                       for r in rows)]
     n = len(numeric) + 1
-    fig, axs = plt.subplots(1, n, figsize=(4.2 * n, 3.4), squeeze=False)
-    for ax, axis in zip(axs[0], numeric):
-        entries = by_axis(rows, [axis])[axis] if _distinct(rows, axis) <= 12 else _binned(rows, axis)
+    cols = min(n, 3)
+    rows_n = math.ceil(n / cols)
+    fig, grid = plt.subplots(rows_n, cols, figsize=(4.4 * cols, 3.3 * rows_n), squeeze=False)
+    axs = list(grid.flat)
+    for ax in axs[n:]:
+        ax.set_visible(False)
+    for ax, axis in zip(axs, numeric):
+        few = axis not in binned_axes and _distinct(rows, axis) <= 12
+        entries = by_axis(rows, [axis])[axis] if few else _binned(rows, axis)
+        entries = [e for e in entries if e["runs"]]
         xs = [e["value"] if not isinstance(e["value"], list) else sum(e["value"]) / 2 for e in entries]
         ys = [100 * (e["balanced_share"] or 0.0) for e in entries]
         ax.plot(xs, ys, "o-")
@@ -131,7 +156,7 @@ def plot(rows: Sequence[dict[str, Any]], axes: Sequence[str], path: str, *, titl
         ax.grid(True, alpha=0.3)
     settle = [r["settle_time_s"] for r in rows if r.get("balanced") is True and
               isinstance(r.get("settle_time_s"), (int, float))]
-    ax = axs[0][-1]
+    ax = axs[n - 1]
     ax.hist(settle, bins=30)
     ax.set_xlabel("settle time [s] (balanced runs)")
     ax.set_ylabel("runs")

@@ -95,6 +95,7 @@ class Sweep:
     runs: tuple[RunSpec, ...]
     axes: tuple[str, ...] = ()
     meta: dict[str, Any] = field(default_factory=dict)
+    random_axes: tuple[str, ...] = ()  # the axes drawn at random (summarised in bins, not per value)
 
 
 def run_seed(sweep_seed: int, index: int) -> int:
@@ -239,8 +240,9 @@ def from_mapping(d: Mapping[str, Any], *, source: str = "sweep") -> Sweep:
                 runs.append(replace(apply_point(base, pt), index=i, seed=run_seed(seed, i)))
             except SweepError as err:
                 raise SweepError(f"{source}: {err}") from None
+    random_axes = tuple(k for k in d.get("random", {}) if k != "n")
     return Sweep(name=str(s.get("name", Path(source).stem)), runs=tuple(runs), axes=axes,
-                 meta={"seed": seed, "repeat": repeat, "source": source})
+                 meta={"seed": seed, "repeat": repeat, "source": source}, random_axes=random_axes)
 
 
 def load(path: str | Path) -> Sweep:
