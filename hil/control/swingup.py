@@ -1,0 +1,156 @@
+"""Swing-up from hanging by energy control (Åström & Furuta 2000), pure functions and one small observer.
+
+Angles from upright, positive when the top leans towards +x (as everywhere in :mod:`hil.control`). The
+pendulum's own equation with the cart's acceleration a as input (seed 000's second model, unlinearised):
+
+    J_p theta_dd = m g l sin(theta) - m l cos(theta) a,      J_p = J + m l^2 (inertia about the pivot)
+
+Its energy, zero upright at rest and -2 m g l hanging at rest,
+
+    E = 1/2 J_p theta_dot^2 + m g l (cos(theta) - 1),
+
+changes only through the cart: dE/dt = -m l a theta_dot cos(theta). The law
+
+    a = a_max sat(k (E - E0) / (2 m g l) sign(theta_dot cos theta))  -  (k_x x + k_v x_dot)
+
+pumps energy in (E < E0) or out (E > E0) at up to a_max per unit of |theta_dot cos theta|, while a
+centring term holds the cart near the middle. A track guard overrides both when the cart, braking at
+a_max, would not stop before the swing's travel limit. The wanted acceleration becomes a voltage through
+the cart's own equation (rotor inertia, back-EMF, viscous and Coulomb friction fed forward, and the
+pendulum's reaction on the cart).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from hil.params import CartPole, Drive
+
+
+def pivot_inertia(cp: CartPole) -> float:
+    """J_p = J + m l^2 [kg m^2]: the pendulum's inertia about its pivot."""
+    return cp.J + cp.m * cp.l**2
+
+
+def energy(cp: CartPole, theta: float, theta_dot: float) -> float:
+    """The pendulum's energy [J] relative to upright at rest: 1/2 J_p theta_dot^2 + m g l (cos theta - 1)."""
+    return 0.5 * pivot_inertia(cp) * theta_dot**2 + cp.m * cp.g * cp.l * (math.cos(theta) - 1.0)
+
+
+def energy_rate(cp: CartPole, theta: float, theta_dot: float, a: float) -> float:
+    """dE/dt [W] when the cart accelerates at a [m/s^2]: -m l a theta_dot cos theta."""
+    return -cp.m * cp.l * a * theta_dot * math.cos(theta)
+
+
+def hanging_energy(cp: CartPole) -> float:
+    """E of the pendulum hanging at rest [J]: -2 m g l."""
+    return -2.0 * cp.m * cp.g * cp.l
+
+
+@dataclass(frozen=True)
+class SwingTuning:
+    """The law's tuning: a_max [m/s^2] the largest acceleration asked for; k [-] the energy gain on
+    (E - E0) / (2 m g l) (large: bang-bang until close to E0); k_x [1/s^2], k_v [1/s] the cart centring;
+    x_guard [m] the travel the guard keeps the cart inside; e0_margin [-] the target E0 as a fraction of
+    2 m g l above upright (a little extra carries the pendulum through friction to the catch)."""
+
+    a_max: float
+    k: float = 6.0
+    k_x: float = 6.0
+    k_v: float = 3.0
+    x_guard: float = 0.25
+    e0_margin: float = 0.02
+
+
+def wanted_acceleration(cp: CartPole, tune: SwingTuning, theta: float, theta_dot: float, x: float,
+                        x_dot: float) -> float:
+    """The cart acceleration [m/s^2] the energy law and the centring ask for, with the track guard."""
+    depth = 2.0 * cp.m * cp.g * cp.l
+    e0 = tune.e0_margin * depth
+    e = energy(cp, theta, theta_dot)
+    s = theta_dot * math.cos(theta)
+    direction = 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
+    pump = tune.a_max * max(-1.0, min(1.0, tune.k * (e - e0) / depth)) * direction
+    a = pump - (tune.k_x * x + tune.k_v * x_dot)
+    a = max(-tune.a_max, min(tune.a_max, a))
+    # the guard: moving outwards, the distance braking at a_max needs must fit inside x_guard
+    if x_dot != 0.0:
+        outward = math.copysign(1.0, x_dot)
+        stop_at = x + outward * x_dot**2 / (2.0 * tune.a_max)
+        if outward * stop_at >= tune.x_guard:
+            a = -outward * tune.a_max
+    return a
+
+
+def voltage_for(cp: CartPole, drive: Drive, a: float, theta: float, theta_dot: float, x_dot: float) -> float:
+    """The motor voltage [V] that gives the cart the acceleration a [m/s^2] in the state (theta, theta_dot,
+    x_dot), from the nonlinear cart equation
+
+        (M + M_r + m) a + m l cos(theta) theta_dd - m l sin(theta) theta_dot^2 = F - b x_dot - F_c sign(x_dot)
+
+    with theta_dd from the pendulum's equation and F = (Kg Kt / (R r)) V - (Kg^2 Kt Ke / (R r^2)) x_dot
+    (rotor inertia M_r = Jm Kg^2 / r^2 on the left). Coulomb friction is fed forward only when moving."""
+    jp = pivot_inertia(cp)
+    s, c = math.sin(theta), math.cos(theta)
+    theta_dd = (cp.m * cp.g * cp.l * s - cp.m * cp.l * c * a) / jp
+    friction = cp.b * x_dot + (math.copysign(cp.coulomb, x_dot) if x_dot != 0.0 else 0.0)
+    force = ((cp.M + drive.reflected_mass + cp.m) * a + cp.m * cp.l * c * theta_dd
+             - cp.m * cp.l * s * theta_dot**2 + friction)
+    return (force + drive.back_emf_damping * x_dot) / drive.force_per_volt
+
+
+@dataclass
+class SwingObserver:
+    """Angle and position with their rates, over the full circle, from quantised samples.
+
+    A steady-state Kalman filter of a constant-velocity model per axis (an alpha-beta filter) at the
+    sample period; the angle's innovation is taken modulo 2 pi, so ``theta`` runs on across +-pi and
+    counts whole turns (a pendulum that falls over and keeps spinning is tracked without a jump).
+    ``bandwidth`` [rad/s] sets the gains (alpha = 1 - exp(-2 w dt) style: a critically damped pair of
+    poles at exp(-w dt)). Reset from a sample before the first use.
+    """
+
+    dt: float
+    bandwidth: float = 60.0
+    theta: float = 0.0
+    theta_dot: float = 0.0
+    x: float = 0.0
+    x_dot: float = 0.0
+    initialised: bool = False
+
+    def __post_init__(self) -> None:
+        z = math.exp(-self.bandwidth * self.dt)  # both closed-loop poles of the alpha-beta filter here
+        self.alpha = 1.0 - z * z
+        self.beta = (1.0 - z) ** 2
+
+    def reset(self, theta: float, x: float) -> None:
+        """Start at rest at the sample (theta [rad], x [m]); the angle is taken in [0, 2 pi) so that turns
+        count from hanging (pi) whichever side of the wrap the first sample fell on."""
+        self.theta, self.x, self.theta_dot, self.x_dot = theta % (2.0 * math.pi), x, 0.0, 0.0
+        self.initialised = True
+
+    def update(self, theta: float, x: float, steps: int = 1) -> None:
+        """Take a sample ``steps`` periods after the last (a lost sample is a longer step)."""
+        if not self.initialised:
+            self.reset(theta, x)
+            return
+        h = self.dt * max(1, steps)
+        th_pred = self.theta + self.theta_dot * h
+        x_pred = self.x + self.x_dot * h
+        r_th = math.remainder(theta - th_pred, 2.0 * math.pi)
+        r_x = x - x_pred
+        self.theta = th_pred + self.alpha * r_th
+        self.theta_dot += self.beta / h * r_th
+        self.x = x_pred + self.alpha * r_x
+        self.x_dot += self.beta / h * r_x
+
+    @property
+    def turns(self) -> int:
+        """Whole turns the angle has made from hanging (signed; 0 until a first full turn)."""
+        return int((self.theta - math.pi) / (2.0 * math.pi))
+
+    @property
+    def theta_upright(self) -> float:
+        """The angle [rad] from the nearest upright, in [-pi, pi)."""
+        return math.remainder(self.theta, 2.0 * math.pi)
