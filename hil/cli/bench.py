@@ -1,6 +1,7 @@
 """``hil bench``: the latency/jitter suite (:mod:`hil.suites.bench`). Exit codes: 0 all cases met the
 thresholds, 1 one did not (or a case failed to run), 2 usage errors (including a tuning option the OS does
-not permit)."""
+not permit). SIGINT/SIGTERM end the running case with all it started (by its process group's PID) and print
+the cases that finished, marked partial: exit 0."""
 
 from __future__ import annotations
 
@@ -22,9 +23,12 @@ from hil.cli.args import (
     positive,
 )
 from hil.cli.args import tuning_from_args as run_tuning_from_args
-from hil.suites.bench.suite import SCENARIOS, SETUPS, run_case_child, sweep_summary, tuning_variants
+from hil.cli.progress import Progress, add_progress_arguments, progress_wanted
+from hil.cli.signals import Interrupted, stop_signals
+from hil.suites.bench.suite import SCENARIOS, SETUPS, case_seconds, run_case_child, sweep_summary, tuning_variants
 
 EXIT_FAILED = EXIT_NOT_BALANCED
+CASE_OVERHEAD_S = 3.0  # a case's start-up and analysis beyond its loop [s], for the time-left estimate
 
 
 def _rates(text: str) -> list[float]:
@@ -82,6 +86,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     b.add_argument("--no-cyclictest", action="store_true", help="do not run cyclictest beside the loop")
     b.add_argument("--json", action="store_true", help="print the results as JSON")
     b.add_argument("--plot", metavar="FILE.png", help="histograms and period error over time")
+    add_progress_arguments(b)
     b.set_defaults(func=cmd_bench)
     return b
 
@@ -119,8 +124,7 @@ def build_cases(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """``hil bench``: run the cases, report, and apply the thresholds."""
-    from hil.suites.bench.report import plot, requirement_checks, table
-    from hil.suites.bench.stats import check_thresholds
+    from hil.suites.bench.report import requirement_checks
 
     if args.cycles is not None and args.cycles < 10:
         print("hil bench: error: --cycles must be at least 10", file=sys.stderr)
@@ -129,17 +133,32 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if not args.sweep:
         check_loop_rate(args.rate, "--rate")
     cases = build_cases(args)
-    results = []
-    for case in cases:
-        if not args.json:
-            print(f"running {case['label']} ...", file=sys.stderr, flush=True)
-        r = run_case_child(case)
-        if r.get("usage"):
-            print(f"hil bench: error: {r['error']}", file=sys.stderr)
-            return EXIT_USAGE
-        if "error" not in r:
-            r["requirements"] = requirement_checks(r)
-        results.append(r)
+    results: list[dict[str, Any]] = []
+    with stop_signals() as flag:
+        try:
+            with Progress("hil bench", len(cases), enabled=progress_wanted(args),
+                          expected_s=sum(case_seconds(c) + CASE_OVERHEAD_S for c in cases)) as progress:
+                for case in cases:
+                    progress.step(case["label"])
+                    r = run_case_child(case)
+                    if r.get("usage"):
+                        print(f"hil bench: error: {r['error']}", file=sys.stderr)
+                        return EXIT_USAGE
+                    if "error" not in r:
+                        r["requirements"] = requirement_checks(r)
+                    results.append(r)
+        except Interrupted:
+            pass
+        flag.finish()  # from here on a signal only lets the report complete
+        return _report(args, cases, results, flag.name)
+
+
+def _report(args: argparse.Namespace, cases: list[dict[str, Any]], results: list[dict[str, Any]],
+            stopped_by: str | None) -> int:
+    """Print the cases that ran (``stopped_by``: the signal that ended the run early) and apply the thresholds."""
+    from hil.suites.bench.report import plot, table
+    from hil.suites.bench.stats import check_thresholds
+
     thresholds = {"max_p99_us": args.max_p99_us, "max_miss_rate": args.max_miss_rate,
                   "max_latency_p99_us": args.max_latency_p99_us}
     failed = [r for r in results if "error" in r]
@@ -148,13 +167,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
             r["threshold_failures"] = check_thresholds(r, **thresholds)
             if r["threshold_failures"]:
                 failed.append(r)
-    report: dict[str, Any] = {"cases": results}
+    not_run = [c["label"] for c in cases[len(results):]]
+    report: dict[str, Any] = {"cases": results, "partial": stopped_by is not None, "interrupted_by": stopped_by,
+                              "not_run": not_run}
     if args.sweep:
         sweep_thr = {k: v for k, v in thresholds.items()}
         if all(v is None for v in sweep_thr.values()):
             sweep_thr = {"max_p99_us": None, "max_miss_rate": 1e-3, "max_latency_p99_us": None}
         report["sweep"] = sweep_summary(results, sweep_thr, bitrate=args.line_bitrate)
-    if args.plot:
+    if args.plot and results:
         plot(results, args.plot)
     if args.json:
         print(dumps_json(report, indent=1))
@@ -178,6 +199,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
             print(f"sweep: highest sustainable rate {s['highest_sustainable_hz']} Hz; bus limit "
                   f"{s['bus_limit_hz']:.0f} Hz with the periodic frames ({s['bus_limit_hz_two_frames_only']:.0f} Hz "
                   "for the two per-cycle frames alone)")
+        if stopped_by:
+            print(f"partial: stopped by {stopped_by} after {len(results)} of {len(cases)} cases; not run: "
+                  f"{', '.join(not_run)}")
+    if stopped_by:
+        return EXIT_OK
     if args.sweep:
         return EXIT_OK if report["sweep"]["highest_sustainable_hz"] is not None else EXIT_FAILED
     return EXIT_FAILED if failed else EXIT_OK

@@ -229,16 +229,31 @@ def corners_row(sweep: Sweep, delta: float = 0.2) -> dict[str, Any]:
     }
 
 
+CORNERS_LABEL = "m, M, l all off at once (8 corners)"
+
+
 def sweep_all(p: RigParams, *, duration: float = DURATION, seed: int = SEED,
-              axes: Sequence[Axis] = AXES) -> dict[str, Any]:
-    """Every axis' row, the corner check, and how long the sweep took [s]."""
+              axes: Sequence[Axis] = AXES, on_step: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Every axis' row, the corner check, and how long the sweep took [s]; ``on_step(label)`` as each row
+    starts. A ``KeyboardInterrupt`` (SIGINT, or SIGTERM through :func:`hil.cli.signals.stop_signals`) ends
+    it early: the rows so far, ``partial`` true and ``interrupted_by`` the signal's name."""
     design = make_design(p, kind="voltage")
     sweep = Sweep(p, design, duration, seed)
     wall0 = time.perf_counter()
-    rows = [sweep.axis_row(a) for a in axes]
-    rows.append(corners_row(sweep))
+    rows: list[dict[str, Any]] = []
+    stopped_by = None
+    step = on_step or (lambda label: None)
+    try:
+        for a in axes:
+            step(a.label)
+            rows.append(sweep.axis_row(a))
+        step(CORNERS_LABEL)
+        rows.append(corners_row(sweep))
+    except KeyboardInterrupt as err:
+        stopped_by = getattr(err, "signal", "SIGINT")
     return {"params": p.name, "duration_s": duration, "seed": seed, "rate_hz": 1.0 / design.dt, "theta0_rad": 0.2,
-            "rows": rows, "runs": sweep.runs, "wall_seconds": time.perf_counter() - wall0}
+            "rows": rows, "runs": sweep.runs, "wall_seconds": time.perf_counter() - wall0,
+            "partial": stopped_by is not None, "interrupted_by": stopped_by}
 
 
 def _fmt(v: float | None, unit: str) -> str:
@@ -276,9 +291,12 @@ def markdown(result: dict[str, Any]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """``python3 -m hil.suites.robustness [--json] [--params P] [--set K=V] [--seed N] [--duration S]``.
 
-    Exit 0 when every required point holds, 1 when one does not, 2 on a usage or parameter error.
+    Exit 0 when every required point holds (or SIGINT/SIGTERM stopped it: the rows so far, marked partial),
+    1 when one does not, 2 on a usage or parameter error. ``--quiet``/``--progress``: the status line on stderr.
     """
     from hil.cli.args import EXIT_USAGE, Parser, add_params_arguments, dumps_json, params_from_args, positive
+    from hil.cli.progress import Progress, add_progress_arguments, progress_wanted
+    from hil.cli.signals import stop_signals
 
     ap = Parser(prog="python3 -m hil.suites.robustness",
                 description="Sweep encoder loss, delay and model mismatch to where the balance breaks.")
@@ -286,21 +304,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=SEED, help="random seed of the faults (default 1)")
     ap.add_argument("--duration", type=positive, default=DURATION, help="simulated seconds per run (default 5)")
     ap.add_argument("--json", action="store_true", help="machine-readable result")
+    add_progress_arguments(ap)
     args = ap.parse_args(argv)
     try:
         p = params_from_args(args)
-        result = sweep_all(p, duration=args.duration, seed=args.seed)
     except HilError as err:
         print(f"hil.suites.robustness: error: {err}", file=sys.stderr)
         return EXIT_USAGE
-    if args.json:
-        print(dumps_json(result))
-    else:
-        print(markdown(result))
-        print(f"\n{len(result['runs'])} lock-step runs of {result['duration_s']:g} s at {result['rate_hz']:g} Hz, "
-              f"seed {result['seed']}, {result['wall_seconds']:.0f} s")
+    with stop_signals() as flag:
+        with Progress("robustness", len(AXES) + 1, enabled=progress_wanted(args)) as progress:
+            result = sweep_all(p, duration=args.duration, seed=args.seed, on_step=progress.step)
+        flag.finish()  # the sweep has ended: a signal from here on only lets the output complete
+        if args.json:
+            print(dumps_json(result))
+        else:
+            print(markdown(result))
+            print(f"\n{len(result['runs'])} lock-step runs of {result['duration_s']:g} s at "
+                  f"{result['rate_hz']:g} Hz, seed {result['seed']}, {result['wall_seconds']:.0f} s")
+            if result["partial"]:
+                print(f"partial: stopped by {result['interrupted_by']} after {len(result['rows'])} of "
+                      f"{len(AXES) + 1} rows")
+    if result["partial"]:
+        return 0
     return 0 if all(r["holds_at_required"] for r in result["rows"]) else 1
-
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

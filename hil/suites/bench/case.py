@@ -284,10 +284,16 @@ def _run_twoproc(c: dict[str, Any], tuning: Any, period: float, duration: float,
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m hil.suites.bench.case CASE_JSON``: run one case, print its figures as one JSON line."""
+    from hil.cli.signals import interrupted_by, stop_signals
+
     argv = sys.argv[1:] if argv is None else argv
     case = json.loads(argv[0])
     try:
-        result = run_case(case)
+        with stop_signals():  # SIGTERM from hil bench: the finally blocks end the loads, cyclictest, the rig
+            result = run_case(case)
+    except KeyboardInterrupt as err:
+        print(json.dumps({"error": f"interrupted by {interrupted_by(err)}", "interrupted": True}))
+        return 0
     except Exception as err:  # reported to the parent, which prints it
         from hil.timing import TuningError
 

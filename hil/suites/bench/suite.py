@@ -10,8 +10,10 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from typing import Any
 
 from hil.suites.bench.stats import check_thresholds
@@ -56,6 +58,36 @@ def _case_command(case: dict[str, Any]) -> list[str]:
     return cmd
 
 
+def case_seconds(case: dict[str, Any]) -> float:
+    """How long the case's loop runs [s]."""
+    return case["cycles"] / case["rate"] if case["cycles"] else case["duration"]
+
+
+def end_process_group(proc: subprocess.Popen, grace: float = 10.0) -> None:
+    """SIGTERM to the process group ``proc`` leads (its PID), SIGKILL to it after ``grace`` [s]; reap ``proc``."""
+    for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            proc.communicate(timeout=wait)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    # the leader has gone; what it started may still be ending: wait for the group to empty
+    for _ in range(100):
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+
+
 def run_case_child(case: dict[str, Any], timeout_pad: float = 60.0) -> dict[str, Any]:
     """Run one case in a fresh child process; its figures, or ``{"error": ...}``."""
     env = dict(os.environ)
@@ -65,18 +97,27 @@ def run_case_child(case: dict[str, Any], timeout_pad: float = 60.0) -> dict[str,
         env.pop("OPENBLAS_NUM_THREADS", None)
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = repo + os.pathsep + env.get("PYTHONPATH", "")
-    duration = case["cycles"] / case["rate"] if case["cycles"] else case["duration"]
+    duration = case_seconds(case)
     try:
-        proc = subprocess.run(_case_command(case), capture_output=True, text=True, env=env,
-                              timeout=duration + timeout_pad)
+        cmd = _case_command(case)
     except PermissionError as err:
         return {"label": case["label"], "rate_hz": case["rate"], "error": str(err), "usage": True}
-    except subprocess.TimeoutExpired:
-        return {"label": case["label"], "rate_hz": case["rate"], "error": "case timed out"}
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    # its own process group (the case's children: cyclictest, CPU burners, firmware-sim, the load sender), so
+    # that an interrupted or hung case is ended with everything it started, by the group's PID
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                          start_new_session=True) as proc:
+        try:
+            stdout, stderr = proc.communicate(timeout=duration + timeout_pad)
+        except subprocess.TimeoutExpired:
+            end_process_group(proc)
+            return {"label": case["label"], "rate_hz": case["rate"], "error": "case timed out"}
+        except BaseException:  # SIGINT/SIGTERM to hil bench: end the case and all it started, then go on up
+            end_process_group(proc)
+            raise
+    lines = [ln for ln in stdout.splitlines() if ln.startswith("{")]
     if not lines:
         return {"label": case["label"], "rate_hz": case["rate"],
-                "error": f"no result (exit {proc.returncode}): {proc.stderr.strip()[-500:]}"}
+                "error": f"no result (exit {proc.returncode}): {stderr.strip()[-500:]}"}
     out = json.loads(lines[-1])
     out.setdefault("label", case["label"])
     out.setdefault("rate_hz", case["rate"])
