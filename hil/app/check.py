@@ -6,28 +6,44 @@
    status; each node's heartbeat state.
 2. Calibration hints: with the pendulum hanging at rest, the ``pend_offset_rad`` that makes it read pi
    (so upright reads 0), and the ``cart_offset_m`` that makes the present cart position read 0.
-3. ``--motor-test``: re-arm the driver with ``Enable=0``, apply ``--volts`` for ``--pulse`` seconds, then
-   0 V / disable; the cart must move towards +x for a positive voltage. A reversed or absent motion is
-   reported with what to change.
+   A pendulum at rest reading near pi is taken to hang: an angle offset that would make the controller park
+   the cart off centre (it holds K_theta theta_error + K_x x = 0) is flagged, as is a cart reading beyond
+   the end stops.
+3. ``--motor-test``, a supervised experiment: ``--volts`` within the driver's limit and ``--pulse`` within
+   :func:`pulse_cap` (the cart cannot travel further than the soft limit ``limits.x_max``), both checked
+   before the bus opens; re-arm the driver with ``Enable=0``, apply the pulse, stopped early (0 V,
+   disable) at the soft limit or at an end-stop flag in DriverStatus; then 0 V / disable. The cart must
+   move towards +x for a positive voltage, and the hanging pendulum's first swing must have the sign the
+   model gives (:func:`hanging_swing_sign`). What happened, and what to change, is in the report.
+
+A stop signal (``should_stop``) at any point ends it with 0 V / disable on the bus, and a partial report.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from hil.control.design import make_design
+from hil.control.model import mass_matrix
+from hil.errors import HilError
 from hil.node.rig_io import RigInterface, calibrate, centring_offset, hanging_offset
-from hil.params import RigParams
+from hil.params import CartPole, RigParams
 from hil.protocol import Codec, DriverStatus, EncoderSample, Heartbeat, RollingCounter, all_ids, default_codec
 from hil.timing import RealClock
 from hil.transport import BusOptions, open_frame_io
 
 RATE_TOLERANCE = 0.2  # a message's measured rate may differ from the DBC's by this share
 MIN_MOTION_M = 1e-3  # the motor test must move the cart at least this far [m]
+SWING_MIN_RAD = 0.01  # the pendulum's first swing counts from this deflection [rad] (~6 counts of 4096)
+HANGING_WITHIN_RAD = 0.3  # a pendulum at rest reading within this of pi [rad] is taken to hang
+PARK_TOLERANCE_M = 0.01  # a calibration that parks the cart further off centre than this is flagged [m]
 POLL_S = 0.001  # how often the listener drains the bus [s]
 
 
@@ -117,68 +133,230 @@ class _Listener:
         return out
 
 
-def _listen(rig: RigInterface, clock: RealClock, until: float, send: Any = None) -> None:
-    """Read the bus through ``rig`` until ``until`` [s]; with ``send(now)``, a command every 10 ms."""
+def hanging_swing_sign(cp: CartPole) -> int:
+    """The sign of theta's response to the cart's acceleration with the pendulum hanging (+1: theta grows
+    when the cart accelerates towards +x, i.e. the bob swings back, towards -x).
+
+    From the pendulum's equation, (J + m l^2) theta_dd + m l cos(theta) x_dd = m g l sin(theta), whose
+    coupling term the model's mass matrix holds at upright (cos 0 = 1): at theta = pi it is m l cos(pi), so
+    d theta_dd / d x_dd = -m l cos(pi) / (J + m l^2).
+    """
+    mm = mass_matrix(cp)
+    return int(np.sign(-mm[0, 1] * math.cos(math.pi) / mm[0, 0]))
+
+
+def pulse_cap(p: RigParams, volts: float) -> float:
+    """The longest pulse [s] at ``volts`` [V] that cannot carry the cart further than the soft limit
+    (``limits.x_max``) from where it starts at rest.
+
+    A bound: during the pulse the cart accelerates at most at the stall force over the cart's mass,
+    a = force_per_volt |V| / M (no back-EMF, no friction, the pendulum's mass left out); after it, at 0 V,
+    the back-EMF and viscous friction brake it with time constant tau = (M + m + reflected mass) / (b +
+    back-EMF damping), so it travels a T^2 / 2 + a T tau; the cap solves that for x_max.
+    """
+    cp, drive = p.cartpole, p.drive
+    a = drive.force_per_volt * abs(volts) / cp.M
+    damping = cp.b + drive.back_emf_damping
+    tau = (cp.M + cp.m + drive.reflected_mass) / damping if damping > 0 else 0.0
+    return -tau + math.sqrt(tau**2 + 2.0 * p.limits.x_max / a)
+
+
+def check_motor_test_inputs(p: RigParams, volts: float, pulse: float) -> None:
+    """:class:`HilError` naming the cap unless ``volts`` [V] is within the driver's limit and ``pulse`` [s]
+    within :func:`pulse_cap` at that voltage."""
+    if abs(volts) > p.driver.v_limit:
+        raise HilError(f"--volts {volts:g} exceeds the driver's limit driver.v_limit = {p.driver.v_limit:g} V")
+    cap = pulse_cap(p, volts)
+    if pulse > cap:
+        raise HilError(
+            f"--pulse {pulse:g} s at {volts:g} V exceeds the cap {cap:.3f} s: the drive "
+            f"({p.drive.force_per_volt:.3f} N/V) could push the {p.cartpole.M:g} kg cart further than the soft "
+            f"limit limits.x_max = {p.limits.x_max * 1e3:.0f} mm"
+        )
+
+
+def park_offset(design_gain: np.ndarray, theta_error: float) -> float:
+    """Where [m] a controller ``u = -K x`` parks the cart when its angle reads ``theta_error`` [rad] too high:
+    upright is the only rest, so K_theta theta_error + K_x x = 0."""
+    k = np.ravel(design_gain)
+    return float(-k[0] * theta_error / k[2])
+
+
+def _listen(rig: RigInterface, clock: RealClock, until: float, send: Any = None,
+            stop: Callable[[], str | None] | None = None) -> str | None:
+    """Read the bus through ``rig`` until ``until`` [s]; with ``send(now)``, a command every 10 ms. With
+    ``stop``, called after every read: the first reason it gives ends the listening early and is returned."""
     next_cmd = clock.now()
     while (now := clock.now()) < until:
         if send is not None and now >= next_cmd:
             send(now)
             next_cmd += 0.01
         rig.read(now)
+        if stop is not None and (why := stop()) is not None:
+            return why
         time.sleep(min(POLL_S, max(0.0, until - clock.now())))
+    return None
 
 
-def run_check(p: RigParams, opts: CheckOptions) -> dict[str, Any]:
-    """Listen, report, and (``motor_test``) pulse the motor; always ends with 0 V / disable."""
+def run_check(p: RigParams, opts: CheckOptions, should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+    """Listen, report, and (``motor_test``) pulse the motor, supervised; always ends with 0 V / disable.
+    ``should_stop()`` true (a stop signal) ends it early: the report so far, ``partial`` true."""
     codec = default_codec()
     clock = RealClock()
     lst = _Listener(p, codec)
     io = open_frame_io(opts.bus, clock.now, accept=all_ids(codec), backend_stamps=True)
     # the controller's own hardware interface: its frame classifier, and its command writer (counter, range)
     rig = RigInterface(io, codec, p.encoders, observer=lst.take)
+    stopped = (lambda: "interrupted" if should_stop() else None) if should_stop is not None else None
 
     def command(volts: float, enable: bool) -> None:
         rig.write(clock.now(), volts, enable)
 
     try:
         t0 = clock.now()
-        _listen(rig, clock, t0 + opts.duration)
-        report = lst.report(clock.now(), opts.duration)
-        if opts.motor_test:
-            report["motor_test"] = _motor_test(rig, lst, clock, p, opts, command)
-            if report["motor_test"]["verdict"] != "ok":
-                report["problems"].append(f"motor test: {report['motor_test']['verdict']}")
+        interrupted = _listen(rig, clock, t0 + opts.duration, stop=stopped)
+        report = lst.report(clock.now(), max(clock.now() - t0, 1e-3))
+        report["calibration_checks"] = _calibration_checks(p, report)
+        report["problems"] += [c for c in report["calibration_checks"] if c]
+        if opts.motor_test and not interrupted:
+            report["motor_test"] = _motor_test(rig, lst, clock, p, opts, command, stopped)
+            mt = report["motor_test"]
+            interrupted = mt.get("stopped") == "interrupted"
+            if not interrupted and not mt["verdict"].startswith("ok"):
+                report["problems"].append(f"motor test: {mt['verdict']}")
+            pend = mt.get("pendulum")
+            if not interrupted and pend and pend["verdict"] != "ok":
+                report["problems"].append(f"pendulum sign: {pend['verdict']}")
     finally:
         for _ in range(3):
             command(0.0, False)
         io.shutdown()
-    report["ok"] = not report["problems"]
+    report["partial"] = bool(interrupted)
+    report["interrupted"] = bool(interrupted)
+    report["ok"] = not report["problems"] and not interrupted
     return report
 
 
+def _calibration_checks(p: RigParams, report: dict[str, Any]) -> list[str]:
+    """Calibrations that would park the cart off centre: a cart reading beyond the end stops, and (a pendulum
+    that reads near hanging at rest) an angle offset the controller turns into a standing cart offset."""
+    out: list[str] = []
+    e = report.get("encoders")
+    if e is None:
+        return out
+    stop = p.track.length / 2
+    if abs(e["x_m"]) > stop:
+        out.append(f"the cart reads {e['x_m'] * 1e3:.1f} mm, beyond the end stops (+-{stop * 1e3:.0f} mm): "
+                   "encoders.cart_offset_m is wrong (the hint with the cart at the centre of the track is the value)")
+    h = e["calibration_hint"]
+    error = math.remainder(e["theta_rad"] - math.pi, 2 * math.pi)
+    if h["pendulum_at_rest"] and abs(error) < HANGING_WITHIN_RAD:
+        park = park_offset(make_design(p, kind="voltage").K_d, error)
+        e["park_offset_m_if_hanging"] = park
+        if abs(park) > PARK_TOLERANCE_M:
+            out.append(f"the hanging pendulum reads {error * 1e3:+.1f} mrad off pi: the controller would park the cart "
+                       f"{park * 1e3:+.0f} mm off centre; set [encoders] pend_offset_rad = "
+                       f"{h['pend_offset_rad_if_hanging_now']:.6f}")
+    return out
+
+
+def _x_now(lst: _Listener, enc: Any) -> float:
+    return calibrate(enc, EncoderSample(lst.cart[-1], lst.pend[-1], 0))[1]
+
+
 def _motor_test(rig: RigInterface, lst: _Listener, clock: RealClock, p: RigParams, opts: CheckOptions,
-                command: Any) -> dict[str, Any]:
-    if abs(opts.volts) > p.driver.v_limit:
-        return {"verdict": f"--volts {opts.volts} exceeds the driver limit {p.driver.v_limit} V"}
-    enc = p.encoders
-    _listen(rig, clock, clock.now() + 0.1, send=lambda now: command(0.0, False))  # re-arm
+                command: Any, stopped: Callable[[], str | None] | None) -> dict[str, Any]:
+    """Re-arm, pulse ``opts.volts`` for ``opts.pulse`` s, stopped early (0 V, disable) at the soft cart limit,
+    at an end-stop flag of the driver, or by a stop signal; then the direction of the cart and the pendulum."""
+    enc, x_max = p.encoders, p.limits.x_max
+    out: dict[str, Any] = {"volts": opts.volts, "pulse_s": opts.pulse, "pulse_cap_s": pulse_cap(p, opts.volts)}
+    why = _listen(rig, clock, clock.now() + 0.1, send=lambda now: command(0.0, False), stop=stopped)  # re-arm
+    if why:
+        return {**out, "stopped": why, "verdict": "interrupted before the pulse"}
     if not lst.cart:
-        return {"verdict": "no encoder samples: cannot see the cart"}
-    before = calibrate(enc, EncoderSample(lst.cart[-1], lst.pend[-1], 0))[1]
-    _listen(rig, clock, clock.now() + opts.pulse, send=lambda now: command(opts.volts, True))
-    _listen(rig, clock, clock.now() + 0.3, send=lambda now: command(0.0, False))  # stop, let it coast
-    after = calibrate(enc, EncoderSample(lst.cart[-1], lst.pend[-1], 0))[1]
+        return {**out, "verdict": "no encoder samples: cannot see the cart"}
+    before = _x_now(lst, enc)
+    out["x_before_m"] = before
+    st = lst.status
+    if st is not None and (st.end_stop_neg or st.end_stop_pos):
+        return {**out, "verdict": "refused: the driver reports the cart at an end stop; move it towards the centre"}
+    if abs(before) >= x_max:
+        return {**out, "verdict": f"refused: the cart is at {before * 1e3:.1f} mm, outside the soft limit "
+                                  f"+-{x_max * 1e3:.0f} mm (limits.x_max); move it towards the centre"}
+    i0 = len(lst.pend)
+    theta0 = calibrate(enc, EncoderSample(lst.cart[-1], lst.pend[-1], 0))[0]
+    status_seen = len(lst.times.get("DriverStatus", []))
+
+    def watch() -> str | None:
+        if stopped is not None and (why := stopped()) is not None:
+            return why
+        s = lst.status
+        fresh = len(lst.times.get("DriverStatus", [])) > status_seen
+        if fresh and s is not None and (s.end_stop_neg or s.end_stop_pos):
+            return "end stop"
+        x = _x_now(lst, enc)
+        if abs(x) >= x_max or abs(x - before) >= x_max:
+            return "soft limit"
+        return None
+
+    t_start = clock.now()
+    why = _listen(rig, clock, t_start + opts.pulse, send=lambda now: command(opts.volts, True), stop=watch)
+    t_stop = clock.now()
+    command(0.0, False)  # at once, not at the next 10 ms tick
+    at_stop = _x_now(lst, enc)
+    coast_stop = stopped if why is None else None
+    why_coast = _listen(rig, clock, clock.now() + 0.3, send=lambda now: command(0.0, False), stop=coast_stop)
+    why = why or why_coast
+    after = _x_now(lst, enc)
     moved = after - before
+    out.update({"x_at_stop_m": at_stop, "x_after_m": after, "moved_m": moved, "stopped": why,
+                "pulse_run_s": t_stop - t_start})
+    out["verdict"] = _verdict(why, moved, at_stop, lst, p, opts)
+    if why != "interrupted" and abs(moved) >= MIN_MOTION_M:
+        thetas = [calibrate(enc, EncoderSample(0, c, 0))[0] for c in lst.pend[i0:]]
+        out["pendulum"] = _pendulum_sign(p, opts.volts, theta0, thetas)
+    return out
+
+
+def _verdict(why: str | None, moved: float, at_stop: float, lst: _Listener, p: RigParams, opts: CheckOptions) -> str:
+    """What happened in words: the supervisor's stop, or the direction of the motion."""
+    enc = p.encoders
+    if why == "interrupted":
+        return f"interrupted by a stop signal: 0 V and disabled at {at_stop * 1e3:.1f} mm"
+    if why == "soft limit":
+        return (f"stopped at the soft limit at {at_stop * 1e3:.1f} mm (limits.x_max {p.limits.x_max * 1e3:.0f} mm), "
+                f"moved {moved * 1e3:.1f} mm")
+    if why == "end stop":
+        s = lst.status
+        side = "+x" if s is not None and s.end_stop_pos else "-x"
+        return f"end stop hit ({side}) at {at_stop * 1e3:.1f} mm: stopped, moved {moved * 1e3:.1f} mm"
     if abs(moved) < MIN_MOTION_M:
-        verdict = (f"the cart moved {moved * 1e3:.2f} mm: no motion (driver not enabled? "
-                   f"status: {lst.status})")
-    elif moved > 0:
-        verdict = "ok"
-    else:
-        verdict = ("reversed: +V moved the cart towards -x; swap the motor leads, or set encoders.cart_sign = "
-                   f"{-enc.cart_sign} if the encoder counts the wrong way")
-    return {"volts": opts.volts, "pulse_s": opts.pulse, "x_before_m": before, "x_after_m": after,
-            "moved_m": moved, "verdict": verdict}
+        return f"the cart moved {moved * 1e3:.2f} mm: no motion (driver not enabled? status: {lst.status})"
+    if np.sign(moved) == np.sign(opts.volts):
+        return f"ok, moved {moved * 1e3:.1f} mm"
+    return ("reversed: +V moved the cart towards -x; swap the motor leads, or set encoders.cart_sign = "
+            f"{-enc.cart_sign} if the encoder counts the wrong way")
+
+
+def _pendulum_sign(p: RigParams, volts: float, theta0: float, thetas: list[float]) -> dict[str, Any]:
+    """The hanging pendulum's first swing [rad] against the sign :func:`hanging_swing_sign` expects for a pulse of
+    ``volts`` [V] (the cart's +V direction is the reference, as in the cart's check)."""
+    expected = hanging_swing_sign(p.cartpole) * int(np.sign(volts))
+    out: dict[str, Any] = {"theta_before_rad": theta0, "expected_sign": expected}
+    if abs(math.remainder(theta0 - math.pi, 2 * math.pi)) > HANGING_WITHIN_RAD:
+        return {**out, "verdict": f"not hanging (reads {theta0:.3f} rad, not near pi): let it hang at rest for the "
+                                  "sign check, or fix encoders.pend_offset_rad"}
+    swing = [math.remainder(t - theta0, 2 * math.pi) for t in thetas]
+    first = next((d for d in swing if abs(d) >= SWING_MIN_RAD), None)
+    if first is None:
+        peak = max((abs(d) for d in swing), default=0.0)
+        return {**out, "first_swing_rad": None,
+                "verdict": f"the pendulum did not swing (|dtheta| <= {peak:.4f} rad): is it free, is its encoder read?"}
+    out["first_swing_rad"] = first
+    if int(np.sign(first)) == expected:
+        return {**out, "verdict": "ok"}
+    return {**out, "verdict": f"reversed: the pendulum swung the wrong way for the model's sign convention; set "
+                              f"encoders.pend_sign = {-p.encoders.pend_sign}"}
 
 
 def format_report(r: dict[str, Any]) -> str:
@@ -204,7 +382,15 @@ def format_report(r: dict[str, Any]) -> str:
     if r["decode_errors"]:
         lines.append("dropped: " + ", ".join(f"{k} {v}" for k, v in r["decode_errors"].items()))
     if "motor_test" in r:
-        lines.append(f"motor test: {r['motor_test']['verdict']}"
-                     + (f" (moved {r['motor_test']['moved_m'] * 1e3:.1f} mm)" if "moved_m" in r["motor_test"] else ""))
-    lines.append("OK" if r["ok"] else "PROBLEMS: " + "; ".join(r["problems"]))
+        mt = r["motor_test"]
+        lines.append(f"motor test: {mt['verdict']} ({mt['volts']:g} V for {mt['pulse_s']:g} s, cap "
+                     f"{mt['pulse_cap_s']:.3f} s)")
+        if "pendulum" in mt:
+            lines.append(f"pendulum sign: {mt['pendulum']['verdict']}")
+    if r.get("partial"):
+        lines.append(f"partial: stopped by {r.get('interrupted_by') or 'a stop signal'}; 0 V and disabled on the bus")
+    elif r["ok"]:
+        lines.append("OK")
+    if r["problems"]:
+        lines.append("PROBLEMS: " + "; ".join(r["problems"]))
     return "\n".join(lines)

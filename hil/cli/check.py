@@ -15,6 +15,7 @@ from hil.cli.args import (
     params_from_args,
     positive,
 )
+from hil.cli.signals import stop_signals
 
 
 def register(sub: Any) -> argparse.ArgumentParser:
@@ -24,8 +25,10 @@ def register(sub: Any) -> argparse.ArgumentParser:
     add_bus_arguments(c)
     c.add_argument("--duration", type=positive, default=3.0, help="seconds to listen (default 3)")
     c.add_argument("--motor-test", action="store_true", help="then pulse the motor and check the direction")
-    c.add_argument("--volts", type=positive, default=1.5, help="motor-test voltage [V] (default 1.5)")
-    c.add_argument("--pulse", type=positive, default=0.2, help="motor-test pulse length [s] (default 0.2)")
+    c.add_argument("--volts", type=positive, default=1.5,
+                   help="motor-test voltage [V] (default 1.5), at most driver.v_limit")
+    c.add_argument("--pulse", type=positive, default=0.2,
+                   help="motor-test pulse length [s] (default 0.2), capped so the cart cannot pass the soft limit")
     c.add_argument("--json", action="store_true", help="machine-readable report")
     c.set_defaults(func=cmd_check)
     return c
@@ -40,9 +43,19 @@ def check_options_from_args(args: argparse.Namespace) -> Any:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    """``hil check``: exit 0 when the rig looks right, 1 when it does not."""
-    from hil.app.check import format_report, run_check
+    """``hil check``: exit 0 when the rig looks right (or a stop signal ended it: 0 V, disable), 1 when it does
+    not, 2 on bad input (a motor test beyond its caps), before the bus opens."""
+    from hil.app.check import check_motor_test_inputs, format_report, run_check
 
-    report = run_check(params_from_args(args), check_options_from_args(args))
-    print(dumps_json(report) if args.json else format_report(report))
+    p = params_from_args(args)
+    opts = check_options_from_args(args)
+    if opts.motor_test:
+        check_motor_test_inputs(p, opts.volts, opts.pulse)
+    with stop_signals(raise_=False) as flag:  # polled: the check ends with 0 V / disable, then reports
+        report = run_check(p, opts, should_stop=flag.is_set)
+        report["interrupted_by"] = flag.name
+        flag.finish()
+        print(dumps_json(report) if args.json else format_report(report))
+    if report["partial"]:
+        return EXIT_OK
     return EXIT_OK if report["ok"] else EXIT_NOT_BALANCED
