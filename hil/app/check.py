@@ -44,6 +44,7 @@ MIN_MOTION_M = 1e-3  # the motor test must move the cart at least this far [m]
 SWING_MIN_RAD = 0.01  # the pendulum's first swing counts from this deflection [rad] (~6 counts of 4096)
 HANGING_WITHIN_RAD = 0.3  # a pendulum at rest reading within this of pi [rad] is taken to hang
 PARK_TOLERANCE_M = 0.01  # a calibration that parks the cart further off centre than this is flagged [m]
+COAST_S = 0.3  # after the pulse, 0 V and disabled, the cart is watched this long [s]
 POLL_S = 0.001  # how often the listener drains the bus [s]
 
 
@@ -293,6 +294,7 @@ def _motor_test(rig: RigInterface, lst: _Listener, clock: RealClock, p: RigParam
         s = lst.status
         fresh = len(lst.times.get("DriverStatus", [])) > status_seen
         if fresh and s is not None and (s.end_stop_neg or s.end_stop_pos):
+            out["end_stop_side"] = "+x" if s.end_stop_pos else "-x"
             return "end stop"
         x = _x_now(lst, enc)
         if abs(x) >= x_max or abs(x - before) >= x_max:
@@ -304,22 +306,27 @@ def _motor_test(rig: RigInterface, lst: _Listener, clock: RealClock, p: RigParam
     t_stop = clock.now()
     command(0.0, False)  # at once, not at the next 10 ms tick
     at_stop = _x_now(lst, enc)
-    coast_stop = stopped if why is None else None
-    why_coast = _listen(rig, clock, clock.now() + 0.3, send=lambda now: command(0.0, False), stop=coast_stop)
-    why = why or why_coast
+    coast_end = clock.now() + COAST_S
+    if why is None:  # 0 V and disabled: the cart coasts; what it meets still counts
+        why = _listen(rig, clock, coast_end, send=lambda now: command(0.0, False), stop=watch)
+        at_stop = _x_now(lst, enc) if why is not None else at_stop
+    if why != "interrupted":
+        why_late = _listen(rig, clock, coast_end, send=lambda now: command(0.0, False), stop=stopped)
+        why = why_late or why
     after = _x_now(lst, enc)
     moved = after - before
     out.update({"x_at_stop_m": at_stop, "x_after_m": after, "moved_m": moved, "stopped": why,
                 "pulse_run_s": t_stop - t_start})
-    out["verdict"] = _verdict(why, moved, at_stop, lst, p, opts)
+    out["verdict"] = _verdict(why, moved, at_stop, lst, p, opts, out.get("end_stop_side", "?"))
     if why != "interrupted" and abs(moved) >= MIN_MOTION_M:
         thetas = [calibrate(enc, EncoderSample(0, c, 0))[0] for c in lst.pend[i0:]]
         out["pendulum"] = _pendulum_sign(p, opts.volts, theta0, thetas)
     return out
 
 
-def _verdict(why: str | None, moved: float, at_stop: float, lst: _Listener, p: RigParams, opts: CheckOptions) -> str:
-    """What happened in words: the supervisor's stop, or the direction of the motion."""
+def _verdict(why: str | None, moved: float, at_stop: float, lst: _Listener, p: RigParams, opts: CheckOptions,
+             side: str) -> str:
+    """What happened in words: the supervisor's stop (``side``: the end stop's), or the direction of the motion."""
     enc = p.encoders
     if why == "interrupted":
         return f"interrupted by a stop signal: 0 V and disabled at {at_stop * 1e3:.1f} mm"
@@ -327,8 +334,6 @@ def _verdict(why: str | None, moved: float, at_stop: float, lst: _Listener, p: R
         return (f"stopped at the soft limit at {at_stop * 1e3:.1f} mm (limits.x_max {p.limits.x_max * 1e3:.0f} mm), "
                 f"moved {moved * 1e3:.1f} mm")
     if why == "end stop":
-        s = lst.status
-        side = "+x" if s is not None and s.end_stop_pos else "-x"
         return f"end stop hit ({side}) at {at_stop * 1e3:.1f} mm: stopped, moved {moved * 1e3:.1f} mm"
     if abs(moved) < MIN_MOTION_M:
         return f"the cart moved {moved * 1e3:.2f} mm: no motion (driver not enabled? status: {lst.status})"
