@@ -140,7 +140,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                           expected_s=sum(case_seconds(c) + CASE_OVERHEAD_S for c in cases)) as progress:
                 for case in cases:
                     progress.step(case["label"])
-                    r = run_case_child(case)
+                    r = run_case_child(case, hold=flag.held)
                     if r.get("usage"):
                         print(f"hil bench: error: {r['error']}", file=sys.stderr)
                         return EXIT_USAGE

@@ -29,11 +29,11 @@ def cmd_faults(args: argparse.Namespace) -> int:
     from hil.suites.faults import SCENARIOS, markdown, run_scenario
 
     p = params_from_args(args)
-    design = make_design(p, kind="voltage")
     rows: list[dict[str, Any]] = []
     stopped_by = None
     with stop_signals() as flag:
         try:
+            design = make_design(p, kind="voltage")
             with Progress("hil faults", len(SCENARIOS), enabled=progress_wanted(args)) as progress:
                 for sc in SCENARIOS:
                     progress.step(sc.label)

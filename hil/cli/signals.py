@@ -39,6 +39,19 @@ class StopFlag:
         """Whether a stop signal came."""
         return self.name is not None
 
+    @contextmanager
+    def held(self) -> Iterator[None]:
+        """Inside: a stop signal is noted, not raised; on leaving, :class:`Interrupted` if one came. For a step
+        that must not be cut in two, such as starting a child process whose PID is needed to end it."""
+        was = self.raising
+        self.raising = False
+        try:
+            yield
+        finally:
+            self.raising = was
+        if was and self.name is not None:
+            raise Interrupted(self.name)
+
     def finish(self) -> None:
         """The work is over: a signal from now on sets the flag but raises nothing (the output completes)."""
         self.raising = False

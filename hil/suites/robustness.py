@@ -237,13 +237,14 @@ def sweep_all(p: RigParams, *, duration: float = DURATION, seed: int = SEED,
     """Every axis' row, the corner check, and how long the sweep took [s]; ``on_step(label)`` as each row
     starts. A ``KeyboardInterrupt`` (SIGINT, or SIGTERM through :func:`hil.cli.signals.stop_signals`) ends
     it early: the rows so far, ``partial`` true and ``interrupted_by`` the signal's name."""
-    design = make_design(p, kind="voltage")
-    sweep = Sweep(p, design, duration, seed)
     wall0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
     stopped_by = None
     step = on_step or (lambda label: None)
+    sweep = None
     try:
+        design = make_design(p, kind="voltage")
+        sweep = Sweep(p, design, duration, seed)
         for a in axes:
             step(a.label)
             rows.append(sweep.axis_row(a))
@@ -251,8 +252,8 @@ def sweep_all(p: RigParams, *, duration: float = DURATION, seed: int = SEED,
         rows.append(corners_row(sweep))
     except KeyboardInterrupt as err:
         stopped_by = getattr(err, "signal", "SIGINT")
-    return {"params": p.name, "duration_s": duration, "seed": seed, "rate_hz": 1.0 / design.dt, "theta0_rad": 0.2,
-            "rows": rows, "runs": sweep.runs, "wall_seconds": time.perf_counter() - wall0,
+    return {"params": p.name, "duration_s": duration, "seed": seed, "rate_hz": p.control.rate, "theta0_rad": 0.2,
+            "rows": rows, "runs": sweep.runs if sweep else [], "wall_seconds": time.perf_counter() - wall0,
             "partial": stopped_by is not None, "interrupted_by": stopped_by}
 
 

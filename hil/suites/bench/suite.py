@@ -14,6 +14,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from typing import Any
 
 from hil.suites.bench.stats import check_thresholds
@@ -63,20 +65,32 @@ def case_seconds(case: dict[str, Any]) -> float:
     return case["cycles"] / case["rate"] if case["cycles"] else case["duration"]
 
 
-def end_process_group(proc: subprocess.Popen, grace: float = 10.0) -> None:
-    """SIGTERM to the process group ``proc`` leads (its PID), SIGKILL to it after ``grace`` [s]; reap ``proc``."""
-    for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 5.0)):
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    """``sig`` to the process group ``proc`` leads; to ``proc`` alone before it has made its group (setsid)."""
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
         try:
-            os.killpg(proc.pid, sig)
+            proc.send_signal(sig)
         except ProcessLookupError:
-            break
+            pass
+
+
+def end_process_group(proc: subprocess.Popen, grace: float = 10.0) -> None:
+    """End ``proc`` and everything in its process group: SIGTERM by the group's PID, again every 0.5 s until
+    ``proc`` has ended (a signal that reaches a child between fork and exec is lost), SIGKILL after ``grace``
+    [s]; then wait for the rest of the group (up to 5 s, then SIGKILL)."""
+    end = time.monotonic() + grace
+    while proc.poll() is None and time.monotonic() < end:
+        _signal_group(proc, signal.SIGTERM)
         try:
-            proc.communicate(timeout=wait)
-            break
+            proc.communicate(timeout=0.5)
         except subprocess.TimeoutExpired:
-            continue
-    # the leader has gone; what it started may still be ending: wait for the group to empty
-    for _ in range(100):
+            pass
+    if proc.poll() is None:
+        _signal_group(proc, signal.SIGKILL)
+        proc.communicate()
+    for _ in range(100):  # what the leader started may still be ending
         try:
             os.killpg(proc.pid, 0)
         except ProcessLookupError:
@@ -88,8 +102,10 @@ def end_process_group(proc: subprocess.Popen, grace: float = 10.0) -> None:
         pass
 
 
-def run_case_child(case: dict[str, Any], timeout_pad: float = 60.0) -> dict[str, Any]:
-    """Run one case in a fresh child process; its figures, or ``{"error": ...}``."""
+def run_case_child(case: dict[str, Any], timeout_pad: float = 60.0,
+                   hold: Callable[[], AbstractContextManager[Any]] = nullcontext) -> dict[str, Any]:
+    """Run one case in a fresh child process; its figures, or ``{"error": ...}``. ``hold()``: a context in which
+    stop signals wait (:meth:`hil.cli.signals.StopFlag.held`), around the start of the child."""
     env = dict(os.environ)
     if case["openblas1"]:
         env["OPENBLAS_NUM_THREADS"] = "1"
@@ -103,17 +119,21 @@ def run_case_child(case: dict[str, Any], timeout_pad: float = 60.0) -> dict[str,
     except PermissionError as err:
         return {"label": case["label"], "rate_hz": case["rate"], "error": str(err), "usage": True}
     # its own process group (the case's children: cyclictest, CPU burners, firmware-sim, the load sender), so
-    # that an interrupted or hung case is ended with everything it started, by the group's PID
-    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                          start_new_session=True) as proc:
-        try:
-            stdout, stderr = proc.communicate(timeout=duration + timeout_pad)
-        except subprocess.TimeoutExpired:
+    # that an interrupted or hung case is ended with everything it started, by the group's PID; a stop signal
+    # waits (``hold``) until the child exists, so that its PID is known
+    proc = None
+    try:
+        with hold():
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                                    start_new_session=True)
+        stdout, stderr = proc.communicate(timeout=duration + timeout_pad)
+    except subprocess.TimeoutExpired:
+        end_process_group(proc)
+        return {"label": case["label"], "rate_hz": case["rate"], "error": "case timed out"}
+    except BaseException:  # SIGINT/SIGTERM to hil bench: end the case and all it started, then go on up
+        if proc is not None:
             end_process_group(proc)
-            return {"label": case["label"], "rate_hz": case["rate"], "error": "case timed out"}
-        except BaseException:  # SIGINT/SIGTERM to hil bench: end the case and all it started, then go on up
-            end_process_group(proc)
-            raise
+        raise
     lines = [ln for ln in stdout.splitlines() if ln.startswith("{")]
     if not lines:
         return {"label": case["label"], "rate_hz": case["rate"],
