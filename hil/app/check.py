@@ -217,8 +217,6 @@ def run_check(p: RigParams, opts: CheckOptions, should_stop: Callable[[], bool] 
         t0 = clock.now()
         interrupted = _listen(rig, clock, t0 + opts.duration, stop=stopped)
         report = lst.report(clock.now(), max(clock.now() - t0, 1e-3))
-        report["calibration_checks"] = _calibration_checks(p, report)
-        report["problems"] += [c for c in report["calibration_checks"] if c]
         if opts.motor_test and not interrupted:
             report["motor_test"] = _motor_test(rig, lst, clock, p, opts, command, stopped)
             mt = report["motor_test"]
@@ -232,6 +230,9 @@ def run_check(p: RigParams, opts: CheckOptions, should_stop: Callable[[], bool] 
         for _ in range(3):
             command(0.0, False)
         io.shutdown()
+    # after the motor test, which follows the listening at once (the design behind this takes seconds)
+    report["calibration_checks"] = _calibration_checks(p, report)
+    report["problems"] += report["calibration_checks"]
     report["partial"] = bool(interrupted)
     report["interrupted"] = bool(interrupted)
     report["ok"] = not report["problems"] and not interrupted
