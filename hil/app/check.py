@@ -230,11 +230,11 @@ def run_check(p: RigParams, opts: CheckOptions, should_stop: Callable[[], bool] 
         for _ in range(3):
             command(0.0, False)
         io.shutdown()
-    # after the motor test, which follows the listening at once (the design behind this takes seconds)
-    report["calibration_checks"] = _calibration_checks(p, report)
-    report["problems"] += report["calibration_checks"]
+    interrupted = interrupted or (should_stop is not None and should_stop())
+    if not interrupted:  # after the motor test, which follows the listening at once (the design takes seconds)
+        report["calibration_checks"] = _calibration_checks(p, report)
+        report["problems"] += report["calibration_checks"]
     report["partial"] = bool(interrupted)
-    report["interrupted"] = bool(interrupted)
     report["ok"] = not report["problems"] and not interrupted
     return report
 
