@@ -152,17 +152,16 @@ def test_the_robustness_sweep_says_partial_in_text():
     assert "partial: stopped by SIGTERM" in out
 
 
-@pytest.mark.realtime
-@SIGNALS
-@pytest.mark.parametrize("when", ["as the case starts", "with cyclictest running"])
-def test_hil_bench_ends_its_case_and_cyclictest_and_says_partial(sig: signal.Signals, when: str):
-    run = Started(["hil.cli.main", "bench", "--duration", "60", "--json", "--progress"])
+def stop_bench(sig: signal.Signals, *extra: str, wait_cyclictest: bool) -> dict[int, str]:
+    """Start ``hil bench`` (one 60 s case), stop it with ``sig`` as its case starts or once cyclictest runs; check
+    the partial result and that nothing it started is left; the processes it had started, PID -> command."""
+    run = Started(["hil.cli.main", "bench", "--duration", "60", "--json", "--progress", *extra])
     run.wait_for_line(lambda line: line.startswith("hil bench 1/1"))
     pids: set[int] = set()
     end = time.monotonic() + 60
     while not pids and time.monotonic() < end:  # the case's process is there (maybe not yet exec'd)
         pids = descendants(run.proc.pid)
-    while when == "with cyclictest running" and time.monotonic() < end:  # it starts once the rig's frames flow
+    while wait_cyclictest and time.monotonic() < end:  # it starts once the rig's frames flow
         pids |= descendants(run.proc.pid)
         if any(is_cyclictest(p) for p in pids):
             break
@@ -175,7 +174,26 @@ def test_hil_bench_ends_its_case_and_cyclictest_and_says_partial(sig: signal.Sig
     assert r["partial"] and r["interrupted_by"] == sig.name and r["cases"] == [] and len(r["not_run"]) == 1
     time.sleep(0.5)
     assert not [p for p in pids if alive(p)], [command_of(p) for p in pids if alive(p)]
+    return started
+
+
+def ran_cyclictest(started: dict[int, str]) -> bool:
+    return any(Path(c.split(" ", 1)[0]).name == "cyclictest" for c in started.values())
+
+
+@pytest.mark.realtime
+@SIGNALS
+@pytest.mark.parametrize("when", ["as the case starts", "with cyclictest running"])
+def test_hil_bench_ends_its_case_and_cyclictest_and_says_partial(sig: signal.Signals, when: str):
+    started = stop_bench(sig, wait_cyclictest=when == "with cyclictest running")
     if when == "with cyclictest running":
         assert any("hil.suites.bench.case" in c for c in started.values())
-        if not any(Path(c.split(" ", 1)[0]).name == "cyclictest" for c in started.values()):
+        if not ran_cyclictest(started):
             pytest.skip("cyclictest not installed: only the case process was checked")
+
+
+@pytest.mark.realtime
+@pytest.mark.skipif(os.geteuid() != 0, reason="twoproc runs in a private network namespace: root only")
+def test_hil_bench_twoproc_ends_the_rig_process_too():
+    started = stop_bench(signal.SIGTERM, "--setup", "twoproc", wait_cyclictest=True)
+    assert any("firmware_sim.cli" in c for c in started.values())
