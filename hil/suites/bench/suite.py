@@ -10,8 +10,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from typing import Any
 
 from hil.suites.bench.stats import check_thresholds
@@ -56,8 +60,52 @@ def _case_command(case: dict[str, Any]) -> list[str]:
     return cmd
 
 
-def run_case_child(case: dict[str, Any], timeout_pad: float = 60.0) -> dict[str, Any]:
-    """Run one case in a fresh child process; its figures, or ``{"error": ...}``."""
+def case_seconds(case: dict[str, Any]) -> float:
+    """How long the case's loop runs [s]."""
+    return case["cycles"] / case["rate"] if case["cycles"] else case["duration"]
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    """``sig`` to the process group ``proc`` leads; to ``proc`` alone before it has made its group (setsid)."""
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        try:
+            proc.send_signal(sig)
+        except ProcessLookupError:
+            pass
+
+
+def end_process_group(proc: subprocess.Popen, grace: float = 10.0) -> None:
+    """End ``proc`` and everything in its process group: SIGTERM by the group's PID, again every 0.5 s until
+    ``proc`` has ended (a signal that reaches a child between fork and exec is lost), SIGKILL after ``grace``
+    [s]; then wait for the rest of the group (up to 5 s, then SIGKILL)."""
+    end = time.monotonic() + grace
+    while proc.poll() is None and time.monotonic() < end:
+        _signal_group(proc, signal.SIGTERM)
+        try:
+            proc.communicate(timeout=0.5)
+        except subprocess.TimeoutExpired:
+            pass
+    if proc.poll() is None:
+        _signal_group(proc, signal.SIGKILL)
+        proc.communicate()
+    for _ in range(100):  # what the leader started may still be ending
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+
+
+def run_case_child(case: dict[str, Any], timeout_pad: float = 60.0,
+                   hold: Callable[[], AbstractContextManager[Any]] = nullcontext) -> dict[str, Any]:
+    """Run one case in a fresh child process; its figures, or ``{"error": ...}``. ``hold()``: a context in which
+    stop signals wait (:meth:`hil.cli.signals.StopFlag.held`), around the start of the child."""
     env = dict(os.environ)
     if case["openblas1"]:
         env["OPENBLAS_NUM_THREADS"] = "1"
@@ -65,18 +113,31 @@ def run_case_child(case: dict[str, Any], timeout_pad: float = 60.0) -> dict[str,
         env.pop("OPENBLAS_NUM_THREADS", None)
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = repo + os.pathsep + env.get("PYTHONPATH", "")
-    duration = case["cycles"] / case["rate"] if case["cycles"] else case["duration"]
+    duration = case_seconds(case)
     try:
-        proc = subprocess.run(_case_command(case), capture_output=True, text=True, env=env,
-                              timeout=duration + timeout_pad)
+        cmd = _case_command(case)
     except PermissionError as err:
         return {"label": case["label"], "rate_hz": case["rate"], "error": str(err), "usage": True}
+    # its own process group (the case's children: cyclictest, CPU burners, firmware-sim, the load sender), so
+    # that an interrupted or hung case is ended with everything it started, by the group's PID; a stop signal
+    # waits (``hold``) until the child exists, so that its PID is known
+    proc = None
+    try:
+        with hold():
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                                    start_new_session=True)
+        stdout, stderr = proc.communicate(timeout=duration + timeout_pad)
     except subprocess.TimeoutExpired:
+        end_process_group(proc)
         return {"label": case["label"], "rate_hz": case["rate"], "error": "case timed out"}
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    except BaseException:  # SIGINT/SIGTERM to hil bench: end the case and all it started, then go on up
+        if proc is not None:
+            end_process_group(proc)
+        raise
+    lines = [ln for ln in stdout.splitlines() if ln.startswith("{")]
     if not lines:
         return {"label": case["label"], "rate_hz": case["rate"],
-                "error": f"no result (exit {proc.returncode}): {proc.stderr.strip()[-500:]}"}
+                "error": f"no result (exit {proc.returncode}): {stderr.strip()[-500:]}"}
     out = json.loads(lines[-1])
     out.setdefault("label", case["label"])
     out.setdefault("rate_hz", case["rate"])
