@@ -147,6 +147,11 @@ def test_the_rig_uses_only_the_lower_layers_of_hil(module):
     assert all(allowed(m) for m in needed), sorted(m for m in needed if not allowed(m))
 
 
+@pytest.mark.parametrize("module", sorted(m for m in GRAPH if m.startswith("hil.sweep")))
+def test_the_sweep_engine_does_not_use_the_command_line(module):
+    assert not {m for m in reachable(GRAPH, module) if m.startswith("hil.cli")}
+
+
 # -- the checks themselves find what they look for --------------------------------------------------
 
 def _tree(tmp_path: Path, files: dict[str, str]) -> Path:

@@ -230,7 +230,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_rows(tmp_path, capsys):
     part, full = tmp_path / "part.csv", tmp_path / "full.csv"
     assert main(["sweep", str(spec_path), "-o", str(part), "--workers", "1", "--limit", "1", "--quiet"]) == 0
     assert len(read_rows(part)[1]) == 1
-    assert "PARTIAL" in capsys.readouterr().out
+    assert "partial: " in capsys.readouterr().out
     assert main(["sweep", str(spec_path), "-o", str(part), "--workers", "2", "--resume", "--quiet", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["resumed"] == 1 and out["done"] == 4 and out["partial"] is False
@@ -281,9 +281,9 @@ def test_a_stop_signal_keeps_the_rows_and_ends_the_workers(tmp_path, sig):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 130, stderr
+    assert proc.returncode == 0, stderr
     assert "Traceback" not in stderr
-    assert f"PARTIAL ({sig.name})" in stdout
+    assert f"partial: stopped by {sig.name}" in stdout
     done = len(read_rows(out)[1])
     assert 1 <= done < 12
     time.sleep(0.5)

@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import sys
-import time
 from typing import Any
 
 from hil.cli.args import EXIT_NOT_BALANCED, EXIT_OK, check_output_path, dumps_json, int_in, plot_suffixes
-
-EXIT_INTERRUPTED = 130  # a stop signal ended the sweep before its last run (the rows so far are kept)
+from hil.cli.progress import add_progress_arguments, progress_wanted
+from hil.cli.signals import stop_signals
 
 
 def register(sub: Any) -> argparse.ArgumentParser:
@@ -28,46 +26,33 @@ def register(sub: Any) -> argparse.ArgumentParser:
     s.add_argument("--plot", metavar="FILE.png", help="success rate per swept axis, settle-time histogram")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.add_argument("--dry-run", action="store_true", help="check the sweep and print its runs; run nothing")
-    s.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+    add_progress_arguments(s)
     s.set_defaults(func=cmd_sweep)
     return s
 
 
-class ProgressLine:
-    """``sweep NAME: 37/120 runs, 2.3 runs/s, 36 s left, 1 failed`` on stderr, at most every 0.5 s;
-    only when stderr is a terminal (and not ``--quiet``)."""
+class SweepProgress:
+    """The sweep's status line (:class:`hil.cli.progress.Progress`): runs done of all, failures, time left."""
 
-    def __init__(self, name: str, enabled: bool) -> None:
-        self.name, self.enabled, self._last, self._first = name, enabled, 0.0, None
-        self._width = 0
+    def __init__(self, name: str, total: int, enabled: bool) -> None:
+        from hil.cli.progress import Progress
+
+        self.bar = Progress(f"sweep {name}", total, enabled=enabled)
+        self._done = 0
 
     def __call__(self, done: int, total: int, failed: int, elapsed: float) -> None:
-        if not self.enabled:
-            return
-        now = time.monotonic()
-        if self._first is None:
-            self._first = done
-        if done < total and now - self._last < 0.5:
-            return
-        self._last = now
-        new = done - self._first
-        rate = new / elapsed if elapsed > 0 and new else 0.0
-        left = f"{(total - done) / rate:.0f} s left" if rate > 0 else "time left unknown"
-        text = f"sweep {self.name}: {done}/{total} runs, {rate:.2f} runs/s, {left}, {failed} failed"
-        sys.stderr.write("\r" + text.ljust(self._width))
-        self._width = len(text)
-        if done >= total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+        if self._done == 0 and done:  # resumed rows count as done from the start
+            self.bar.done = max(0, done - 1)
+        self._done = done
+        self.bar.step(f"{done} done, {failed} failed")
 
-    def end(self) -> None:
-        if self.enabled and self._width:
-            sys.stderr.write("\n")
+    def close(self) -> None:
+        self.bar.close()
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    """``hil sweep``: exit 0 when every run finished without an error, 1 when some raised, 130 when a signal
-    stopped the sweep (its rows so far are in -o; ``--resume`` continues it)."""
+    """``hil sweep``: exit 0 when every run finished without an error (or a stop signal ended the sweep:
+    its rows so far are in -o, the summary says partial, ``--resume`` continues it), 1 when some raised."""
     from hil.sweep import report, spec
     from hil.sweep.backends import make_backend
     from hil.sweep.engine import run_sweep
@@ -89,14 +74,18 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"{len(sweep.runs)} runs; columns: {', '.join(columns)}")
         return EXIT_OK
     writer = RowWriter(args.output, columns, resume=args.resume)
-    progress = ProgressLine(sweep.name, enabled=not args.quiet and sys.stderr.isatty())
-    try:
-        backend = make_backend(args.workers, args.scheduler)
-    except BaseException:
-        writer.close()
-        raise
-    res = run_sweep(sweep, backend, writer, progress=progress, limit=args.limit)
-    progress.end()
+    with stop_signals() as flag:
+        try:
+            backend = make_backend(args.workers, args.scheduler)
+        except BaseException:
+            writer.close()
+            raise
+        progress = SweepProgress(sweep.name, len(sweep.runs), progress_wanted(args))
+        try:
+            res = run_sweep(sweep, backend, writer, progress=progress, limit=args.limit)
+        finally:
+            progress.close()
+        flag.finish()
     summary = report.summarize(res.rows, sweep.axes, sweep.random_axes)
     out = {"sweep": sweep.name, "runs": res.total, "done": len(res.rows), "partial": res.partial,
            "stopped_by": res.stopped_by or None, "resumed": res.resumed, "failed_runs": res.failed,
@@ -109,9 +98,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(dumps_json(out))
     else:
         print(report.markdown(summary))
-        state = f"PARTIAL ({res.stopped_by}): " if res.stopped_by else ("PARTIAL: " if res.partial else "")
+        state = f"partial: stopped by {res.stopped_by}; " if res.stopped_by else ("partial: " if res.partial else "")
         print(f"\n{state}{len(res.rows)}/{res.total} runs ({res.resumed} resumed), {len(res.failed)} failed, "
               f"{res.wall_s:.1f} s on {res.backend} ({res.workers} workers); rows in {args.output}")
     if res.stopped_by:
-        return EXIT_INTERRUPTED
+        return EXIT_OK
     return EXIT_NOT_BALANCED if res.failed else EXIT_OK

@@ -1,17 +1,16 @@
 """The sweep engine: every run of a :class:`Sweep` on a backend, each row to the file as it arrives.
 
 :func:`run_sweep` skips runs the file already holds (resume), streams the rest through the backend,
-writes each row as it arrives and reports progress through a callback. SIGINT and SIGTERM end it
-cleanly: the backend is closed (pool workers ended by PID, Dask futures cancelled), the rows so far stay
-on disk, and the result is marked partial.
+writes each row as it arrives and reports progress through a callback. A ``KeyboardInterrupt`` (SIGINT,
+or the stop signals of :mod:`hil.cli.signals`, which raise one naming the signal) ends it cleanly: the
+backend is closed (pool workers ended by PID, Dask futures cancelled), the rows so far stay on disk, and
+the result is marked partial.
 """
 
 from __future__ import annotations
 
-import contextlib
-import signal
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,30 +20,6 @@ from hil.sweep.spec import Sweep
 from hil.sweep.store import RowWriter
 
 Progress = Callable[[int, int, int, float], None]  # done, total, failed, elapsed [s]
-
-
-class StopRequestedError(Exception):
-    """A stop signal arrived; ``signal_name`` says which."""
-
-    def __init__(self, signal_name: str) -> None:
-        super().__init__(signal_name)
-        self.signal_name = signal_name
-
-
-@contextlib.contextmanager
-def stop_signals_raise() -> Iterator[None]:
-    """Within the block SIGINT and SIGTERM raise :class:`StopRequestedError` (also out of a blocking wait);
-    the previous handlers come back after it."""
-
-    def handler(signum: int, frame: Any) -> None:
-        raise StopRequestedError(signal.Signals(signum).name)
-
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
 
 
 @dataclass
@@ -76,15 +51,14 @@ def run_sweep(sweep: Sweep, backend: Backend, writer: RowWriter, *, progress: Pr
     if progress:
         progress(len(rows), res.total, failed, 0.0)
     try:
-        with stop_signals_raise():
-            for row in backend.rows(run_one, todo):
-                writer.write(row)
-                rows[row["run"]] = row
-                failed += bool(row.get("error"))
-                if progress:
-                    progress(len(rows), res.total, failed, time.perf_counter() - t0)
-    except StopRequestedError as stop:
-        res.stopped_by = stop.signal_name
+        for row in backend.rows(run_one, todo):
+            writer.write(row)
+            rows[row["run"]] = row
+            failed += bool(row.get("error"))
+            if progress:
+                progress(len(rows), res.total, failed, time.perf_counter() - t0)
+    except KeyboardInterrupt as stop:
+        res.stopped_by = getattr(stop, "signal", "SIGINT")
     finally:
         backend.close()
         writer.close()
