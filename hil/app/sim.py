@@ -95,7 +95,8 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     rig = Rig(p, rig_io, codec=codec, theta0=cfg.theta0, x0=cfg.x0, disturbance_std=cfg.disturbance,
               seed=cfg.seed, t0=t0, faults=cfg.faults, hold=cfg.hold)
     node = ControlNode(RigInterface(ctl_io, codec, p.encoders),
-                       Controller(design, Supervision.from_params(p), recover=cfg.recover))
+                       Controller(design, Supervision.from_params(p), recover=cfg.recover),
+                       simulated_time=cfg.lockstep)
     period = 1.0 / cfg.rate
     truth = node.telemetry.truth
     applied = node.telemetry.applied

@@ -112,6 +112,14 @@ class Progress:
         self.what = what
         self._show()
 
+    def update(self, done: int, what: str) -> None:
+        """``done`` of the steps have finished and ``what`` is running now (work whose steps finish out of
+        order, such as runs on a pool)."""
+        if not self.enabled:
+            return
+        self.done, self.what = min(done, self.total), what
+        self._show()
+
     def close(self) -> None:
         """The work ended (done or stopped): stop the ticker and end the line."""
         if not self.enabled:

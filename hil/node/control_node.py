@@ -22,7 +22,8 @@ class ControlNode:
     """One controller on one bus; ``cycle(t, dt)`` is a whole control period's work."""
 
     def __init__(self, rig: RigInterface, controller: Controller, *, heartbeat_period: float = 0.1,
-                 timer: Callable[[], float] = time.perf_counter, record: bool = True) -> None:
+                 timer: Callable[[], float] = time.perf_counter, record: bool = True,
+                 simulated_time: bool = False) -> None:
         self.rig = rig
         self.ctl = controller
         self.telemetry = Telemetry()
@@ -31,6 +32,9 @@ class ControlNode:
         self._hb_counter = 0
         self.timer = timer
         self.record = record
+        # on a simulated clock no time passes while the cycle computes: the read's duration (which ages the
+        # sample the controller uses) is 0, not the CPU's, or a lock-step run would depend on the host's speed
+        self.simulated_time = simulated_time
 
     def cycle(self, t: float, dt: float) -> Mode:
         """Read the bus, estimate and supervise, compute the command, write it; returns the mode."""
@@ -39,7 +43,8 @@ class ControlNode:
         r = self.rig.read(t)
         c1 = timer()
         ctl = self.ctl
-        cmd = ctl.update(t, dt, r, c1 - c0, timer, c1)  # positional: the hot path
+        read_time = 0.0 if self.simulated_time else c1 - c0  # [s] on the loop's clock
+        cmd = ctl.update(t, dt, r, read_time, timer, c1)  # positional: the hot path
         t_estimate, t_control = ctl.stage_times
         c3 = ctl.stage_end
         self.rig.write(t, cmd.voltage, cmd.enable, cmd.sample_ref)
@@ -51,7 +56,7 @@ class ControlNode:
         if self.record:
             est = ctl.estimator.state
             # age at use: from the frame's receive stamp to the end of read, on the loop's clock
-            age = t + (c1 - c0) - r.sample_time if r.sample_time is not None else float("nan")
+            age = t + read_time - r.sample_time if r.sample_time is not None else float("nan")
             self.telemetry.append((
                 t, int(ctl.mode), r.theta if r.sample else float("nan"), r.x if r.sample else float("nan"),
                 est[0], est[1], est[2], est[3], cmd.voltage, float(cmd.enable),

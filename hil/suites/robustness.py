@@ -32,16 +32,14 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
-from firmware_sim.faults import parse_fault
 from hil import params as params_mod
-from hil.app.outcome import why_not_balanced
-from hil.app.sim import SimConfig, run_sim
-from hil.control.design import Design, make_design
 from hil.errors import HilError
 from hil.params import RigParams
+from hil.sweep.engine import map_rows
+from hil.sweep.spec import RunSpec
 
 DURATION = 5.0  # s per run: the catch settles within 3 s, then at least 2 s of balance
 SEED = 1
@@ -60,13 +58,97 @@ class Edge:
     evaluations: int
 
 
+class EdgeSearch:
+    """:func:`find_edge` as a state machine, so that many searches can run side by side on a sweep backend.
+
+    :meth:`wanted` says which values to evaluate next (during the grid walk up to ``n`` grid points at
+    once, during the bisection the one midpoint); :meth:`tell` takes each verdict. Points of the grid
+    beyond its first failure may be evaluated when several are asked at once; they do not change the edge
+    (the first failure along the grid is the one bisected), only the number of runs.
+    """
+
+    def __init__(self, grid: Sequence[float], *, resolution: float, integer: bool = False) -> None:
+        if not grid:
+            raise ValueError("find_edge needs a non-empty grid")
+        if not resolution > 0:
+            raise ValueError(f"resolution must be > 0, got {resolution!r}")
+        self.grid, self.resolution, self.integer = tuple(grid), resolution, integer
+        self.results: dict[float, bool] = {}
+        self.good: float | None = None
+        self.bad: float | None = None
+        self._i = 0  # the grid walk's position
+        self.done = False
+        self._advance()
+
+    def wanted(self, n: int = 1) -> list[float]:
+        """The values to evaluate now (empty once done)."""
+        if self.done:
+            return []
+        if self.bad is None:
+            return [v for v in self.grid[self._i:self._i + max(1, n)] if v not in self.results]
+        return [self._mid()]
+
+    def tell(self, value: float, holds: bool) -> None:
+        """The verdict at ``value``."""
+        self.results[value] = bool(holds)
+        self._advance()
+
+    def _mid(self) -> float:
+        assert self.good is not None and self.bad is not None
+        mid = _snap((self.good + self.bad) / 2, self.resolution, towards=self.good)
+        return int(mid) if self.integer else mid
+
+    def _advance(self) -> None:
+        if self.bad is None:
+            while self._i < len(self.grid) and self.grid[self._i] in self.results:
+                v = self.grid[self._i]
+                if self.results[v]:
+                    self.good, self._i = v, self._i + 1
+                else:
+                    self.bad = v
+                    break
+            if self.bad is None:
+                self.done = self._i >= len(self.grid)
+                return
+            if self.good is None:
+                self.done = True
+                return
+        else:
+            for v, ok in self.results.items():  # a bisection verdict narrows the bracket
+                if _between(v, self.good, self.bad):
+                    if ok:
+                        self.good = v
+                    else:
+                        self.bad = v
+        while not self.done:
+            close = abs(self.bad - self.good) <= self.resolution + 1e-9
+            if close or (mid := self._mid()) in (self.good, self.bad):
+                self.done = True
+            elif mid in self.results:
+                if self.results[mid]:
+                    self.good = mid
+                else:
+                    self.bad = mid
+            else:
+                break
+
+    @property
+    def edge(self) -> Edge:
+        """The result (meaningful once :attr:`done`)."""
+        return Edge(self.good, self.bad, len(self.results))
+
+
+def _between(v: float, a: float | None, b: float | None) -> bool:
+    return a is not None and b is not None and min(a, b) < v < max(a, b)
+
+
 def find_edge(holds: Callable[[float], bool], grid: Sequence[float], *, resolution: float,
               integer: bool = False) -> Edge:
     """The first transition from holding to failing along ``grid``, bisected to ``resolution``.
 
     Parameters
     ----------
-    holds : the predicate; called once per distinct value (results are memoised).
+    holds : the predicate; called once per distinct value.
     grid : values ordered from the holding end outward (ascending or descending).
     resolution : the bisection stops when last holding and first failing are this close [axis unit];
         its midpoints are multiples of ``resolution`` (rounded towards the holding side).
@@ -76,38 +158,11 @@ def find_edge(holds: Callable[[float], bool], grid: Sequence[float], *, resoluti
     -------
     Edge : last holding value, first failing value (None if none failed), predicate calls.
     """
-    if not grid:
-        raise ValueError("find_edge needs a non-empty grid")
-    if not resolution > 0:
-        raise ValueError(f"resolution must be > 0, got {resolution!r}")
-    memo: dict[float, bool] = {}
-
-    def ok(v: float) -> bool:
-        if v not in memo:
-            memo[v] = bool(holds(v))
-        return memo[v]
-
-    good: float | None = None
-    bad: float | None = None
-    for v in grid:
-        if ok(v):
-            good = v
-        else:
-            bad = v
-            break
-    if bad is None or good is None:
-        return Edge(good, bad, len(memo))
-    while abs(bad - good) > resolution + 1e-9:
-        mid = _snap((good + bad) / 2, resolution, towards=good)
-        if integer:
-            mid = int(mid)
-        if mid in (good, bad):
-            break
-        if ok(mid):
-            good = mid
-        else:
-            bad = mid
-    return Edge(good, bad, len(memo))
+    search = EdgeSearch(grid, resolution=resolution, integer=integer)
+    while not search.done:
+        for v in search.wanted(1):
+            search.tell(v, holds(v))
+    return search.edge
 
 
 def _snap(v: float, step: float, *, towards: float) -> float:
@@ -146,81 +201,107 @@ AXES: tuple[Axis, ...] = (
 )
 
 
+def scale_overrides(p: RigParams, factors: dict[str, float]) -> list[str]:
+    """``cartpole.*`` overrides for ``m``, ``M``, ``l`` scaled by ``factors``, J following the body it
+    belongs to (m -> J m, l -> J l^2)."""
+    cp = p.cartpole
+    values = {k: getattr(cp, k) * f for k, f in factors.items()}
+    j = cp.J * factors.get("m", 1.0) * factors.get("l", 1.0) ** 2
+    if j != cp.J:
+        values["J"] = j
+    return [f"cartpole.{k}={v!r}" for k, v in values.items()]
+
+
 def scaled_rig(p: RigParams, param: str, factor: float) -> RigParams:
     """The rig with ``cartpole.<param>`` scaled by ``factor`` (and J with it: m -> J m, l -> J l^2)."""
-    cp = p.cartpole
-    values = {param: getattr(cp, param) * factor}
-    if param == "m":
-        values["J"] = cp.J * factor
-    elif param == "l":
-        values["J"] = cp.J * factor**2
-    return params_mod.override(p, [f"cartpole.{k}={v!r}" for k, v in values.items()])
+    return params_mod.override(p, scale_overrides(p, {param: factor}))
 
 
 @dataclass
-class Sweep:
-    """Runs the points of every axis against one nominal design; keeps each run's outcome."""
+class Runs:
+    """Builds the lock-step runs of the sweep (plain :class:`RunSpec` data) and runs them in batches on a
+    sweep backend; keeps each run's outcome."""
 
+    params: str
+    overrides: tuple[str, ...]
     p: RigParams
-    design: Design
+    backend: Any
     duration: float = DURATION
     seed: int = SEED
     runs: list[dict[str, Any]] = field(default_factory=list)
 
-    def run(self, p_rig: RigParams, faults: list, *, label: str, value: Any) -> dict[str, Any]:
-        """One lock-step run of ``p_rig`` with ``faults`` under the nominal design; its outcome."""
-        cfg = SimConfig(duration=self.duration, theta0=0.2, seed=self.seed, faults=faults, rate=1.0 / self.design.dt)
-        res = run_sim(p_rig, self.design, cfg)
-        s, caught = res.summary, res.node.ctl.balance_start is not None
-        failure = None if s["balanced"] else why_not_balanced(s, caught=caught)
-        out = {"axis": label, "value": value, "balanced": s["balanced"], "final_mode": s["final_mode"],
-               "reason": s["reason"], "end_stop_impacts": s["end_stop_impacts"],
-               "final_theta_rad": s["final_theta_rad"], "max_abs_theta_rad": s["max_abs_theta_rad"],
-               "max_abs_x_m": s["max_abs_x_m"], "failure": failure}
-        self.runs.append(out)
-        return out
-
-    def run_point(self, axis: Axis, value: float) -> dict[str, Any]:
-        """The run at ``value`` on ``axis``."""
-        p_rig, faults = self.p, []
-        if axis.kind == "loss":
-            faults = [parse_fault(f"drop-encoder:rate={value!r}")]
+    def spec(self, axis: Axis | None, value: Any) -> RunSpec:
+        """The run of ``axis`` at ``value`` (``axis`` None: ``value`` is the corner's factors)."""
+        rig_set: list[str] = []
+        faults: tuple[str, ...] = ()
+        if axis is None:
+            rig_set = scale_overrides(self.p, value)
+        elif axis.kind == "loss":
+            faults = (f"drop-encoder:rate={value!r}",)
         elif axis.kind == "delay":
-            faults = [parse_fault(f"delay-encoder:cycles={int(value)}")]
+            faults = (f"delay-encoder:cycles={int(value)}",)
         elif axis.kind.startswith("scale:"):
-            p_rig = scaled_rig(self.p, axis.kind.split(":", 1)[1], value)
+            rig_set = scale_overrides(self.p, {axis.kind.split(":", 1)[1]: value})
         else:
             raise ValueError(f"unknown axis kind {axis.kind!r}")
-        return self.run(p_rig, faults, label=axis.label, value=value)
+        return RunSpec(index=len(self.runs), params=self.params, set_=self.overrides, rig_set=tuple(rig_set),
+                       faults=faults, theta0=0.2, duration=self.duration, seed=self.seed)
 
-    def axis_row(self, axis: Axis) -> dict[str, Any]:
-        """The required point's verdict and the edge of ``axis``."""
-        seen: dict[float, dict[str, Any]] = {}
+    def batch(self, points: list[tuple[str, Axis | None, Any]]) -> list[dict[str, Any]]:
+        """Run ``(label, axis, value)`` points at once; their outcomes in order (a run that raised is
+        reported as not holding, its error as the failure)."""
+        specs = []
+        for _, axis, value in points:
+            specs.append(replace(self.spec(axis, value), index=len(self.runs) + len(specs)))
+        out = []
+        for (label, _, value), row in zip(points, map_rows(self.backend, specs)):
+            failure = row["error"] or (None if row["balanced"] else row["outcome"])
+            out.append({"axis": label, "value": value, "balanced": bool(row["balanced"]) and not row["error"],
+                        "final_mode": row.get("final_mode"), "reason": row.get("reason"),
+                        "end_stop_impacts": row.get("end_stop_impacts"),
+                        "final_theta_rad": row.get("final_theta_rad"),
+                        "max_abs_theta_rad": row.get("max_abs_theta_rad"), "max_abs_x_m": row.get("max_abs_x_m"),
+                        "failure": failure})
+        self.runs.extend(out)
+        return out
 
-        def holds(v: float) -> bool:
-            seen[v] = self.run_point(axis, v)
-            return bool(seen[v]["balanced"])
 
-        edge = find_edge(holds, axis.grid, resolution=axis.resolution, integer=axis.integer)
-        fail = seen.get(edge.first_failing) if edge.first_failing is not None else None
-        return {
-            "axis": axis.label, "unit": axis.unit, "required": axis.required,
-            "holds_at_required": seen[axis.required]["balanced"],
+def axis_rows(runs: Runs, axes: Sequence[Axis], *, workers: int = 1,
+              on_step: Callable[[int, str], None] | None = None) -> list[dict[str, Any]]:
+    """The required point's verdict and the edge of every axis, searched side by side: each round asks
+    every unfinished axis for its next values (about ``workers`` runs in all) and runs them as one batch.
+    ``on_step(axes finished, what runs)`` as each batch starts."""
+    searches = {a.label: EdgeSearch(a.grid, resolution=a.resolution, integer=a.integer) for a in axes}
+    seen: dict[str, dict[float, dict[str, Any]]] = {a.label: {} for a in axes}
+    by_label = {a.label: a for a in axes}
+    while active := [label for label, s in searches.items() if not s.done]:
+        per = max(1, -(-workers // len(active)))
+        points = [(label, by_label[label], v) for label in active for v in searches[label].wanted(per)]
+        if on_step is not None:
+            on_step(len(axes) - len(active), f"{len(points)} runs ({len(runs.runs)} done): "
+                    + ", ".join(sorted({p[0] for p in points})))
+        for (label, _, v), out in zip(points, runs.batch(points)):
+            seen[label][v] = out
+            searches[label].tell(v, out["balanced"])
+    rows = []
+    for a in axes:
+        edge = searches[a.label].edge
+        fail = seen[a.label].get(edge.first_failing) if edge.first_failing is not None else None
+        rows.append({
+            "axis": a.label, "unit": a.unit, "required": a.required,
+            "holds_at_required": seen[a.label][a.required]["balanced"],
             "last_holding": edge.last_holding, "first_failing": edge.first_failing,
             "failure": None if fail is None else fail["failure"],
-            "resolution": axis.resolution, "grid": list(axis.grid), "runs": edge.evaluations,
-        }
+            "resolution": a.resolution, "grid": list(a.grid), "runs": len(seen[a.label]),
+        })
+    return rows
 
 
-def corners_row(sweep: Sweep, delta: float = 0.2) -> dict[str, Any]:
+def corners_row(runs: Runs, delta: float = 0.2) -> dict[str, Any]:
     """All 8 combinations of m, M, l at 1 +- ``delta`` on the rig at once (J following m and l)."""
     label = f"m, M, l all off at once, each x {1 - delta:g} or x {1 + delta:g} (8 corners)"
-    failed = []
-    for fm, fM, fl in itertools.product((1 - delta, 1 + delta), repeat=3):
-        p = scaled_rig(scaled_rig(scaled_rig(sweep.p, "m", fm), "M", fM), "l", fl)
-        r = sweep.run(p, [], label=label, value={"m": fm, "M": fM, "l": fl})
-        if not r["balanced"]:
-            failed.append(r)
+    corners = [{"m": fm, "M": fM, "l": fl} for fm, fM, fl in itertools.product((1 - delta, 1 + delta), repeat=3)]
+    failed = [r for r in runs.batch([(label, None, c) for c in corners]) if not r["balanced"]]
     return {
         "axis": label, "unit": "x nominal", "required": delta, "holds_at_required": not failed,
         "last_holding": None, "first_failing": None,
@@ -232,28 +313,34 @@ def corners_row(sweep: Sweep, delta: float = 0.2) -> dict[str, Any]:
 CORNERS_LABEL = "m, M, l all off at once (8 corners)"
 
 
-def sweep_all(p: RigParams, *, duration: float = DURATION, seed: int = SEED,
-              axes: Sequence[Axis] = AXES, on_step: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Every axis' row, the corner check, and how long the sweep took [s]; ``on_step(label)`` as each row
-    starts. A ``KeyboardInterrupt`` (SIGINT, or SIGTERM through :func:`hil.cli.signals.stop_signals`) ends
-    it early: the rows so far, ``partial`` true and ``interrupted_by`` the signal's name."""
+def sweep_all(params: str = "default", overrides: Sequence[str] = (), *, duration: float = DURATION,
+              seed: int = SEED, axes: Sequence[Axis] = AXES, workers: int | None = 1, scheduler: str | None = None,
+              on_step: Callable[[int, str], None] | None = None) -> dict[str, Any]:
+    """Every axis' row, the corner check, and how long the sweep took [s], on ``workers`` local processes
+    or the Dask cluster at ``scheduler`` (the rows do not depend on which). ``on_step(rows finished,
+    what)`` as each batch starts. A ``KeyboardInterrupt`` (SIGINT, or SIGTERM through
+    :func:`hil.cli.signals.stop_signals`) ends it early: the rows so far, ``partial`` true and
+    ``interrupted_by`` the signal's name."""
+    from hil.sweep.backends import make_backend
+
+    p = params_mod.load(params, overrides)
     wall0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
     stopped_by = None
-    step = on_step or (lambda label: None)
-    sweep = None
+    step = on_step or (lambda done, what: None)
+    backend = make_backend(workers, scheduler)
+    runs = Runs(str(params), tuple(overrides), p, backend, duration, seed)
     try:
-        design = make_design(p, kind="voltage")
-        sweep = Sweep(p, design, duration, seed)
-        for a in axes:
-            step(a.label)
-            rows.append(sweep.axis_row(a))
-        step(CORNERS_LABEL)
-        rows.append(corners_row(sweep))
+        rows.extend(axis_rows(runs, axes, workers=getattr(backend, "workers", 1), on_step=step))
+        step(len(axes), CORNERS_LABEL)
+        rows.append(corners_row(runs))
     except KeyboardInterrupt as err:
         stopped_by = getattr(err, "signal", "SIGINT")
+    finally:
+        backend.close()
     return {"params": p.name, "duration_s": duration, "seed": seed, "rate_hz": p.control.rate, "theta0_rad": 0.2,
-            "rows": rows, "runs": sweep.runs if sweep else [], "wall_seconds": time.perf_counter() - wall0,
+            "rows": rows, "runs": runs.runs, "wall_seconds": time.perf_counter() - wall0,
+            "backend": backend.name, "workers": getattr(backend, "workers", 1),
             "partial": stopped_by is not None, "interrupted_by": stopped_by}
 
 
@@ -295,7 +382,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     Exit 0 when every required point holds (or SIGINT/SIGTERM stopped it: the rows so far, marked partial),
     1 when one does not, 2 on a usage or parameter error. ``--quiet``/``--progress``: the status line on stderr.
     """
-    from hil.cli.args import EXIT_USAGE, Parser, add_params_arguments, dumps_json, params_from_args, positive
+    from hil.cli.args import (
+        EXIT_USAGE,
+        Parser,
+        add_params_arguments,
+        dumps_json,
+        int_in,
+        params_from_args,
+        positive,
+    )
     from hil.cli.progress import Progress, add_progress_arguments, progress_wanted
     from hil.cli.signals import stop_signals
 
@@ -305,29 +400,40 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=SEED, help="random seed of the faults (default 1)")
     ap.add_argument("--duration", type=positive, default=DURATION, help="simulated seconds per run (default 5)")
     ap.add_argument("--json", action="store_true", help="machine-readable result")
+    where = ap.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int_in(1, 1024), default=1,
+                       help="local worker processes (default 1: in this process; the rows are the same)")
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask distributed scheduler")
     add_progress_arguments(ap)
     args = ap.parse_args(argv)
     try:
-        p = params_from_args(args)
+        params_from_args(args)
     except HilError as err:
         print(f"hil.suites.robustness: error: {err}", file=sys.stderr)
         return EXIT_USAGE
     with stop_signals() as flag:
         with Progress("robustness", len(AXES) + 1, enabled=progress_wanted(args)) as progress:
-            result = sweep_all(p, duration=args.duration, seed=args.seed, on_step=progress.step)
+            try:
+                result = sweep_all(args.params, args.overrides, duration=args.duration, seed=args.seed,
+                                   workers=args.workers, scheduler=args.scheduler, on_step=progress.update)
+            except HilError as err:
+                print(f"hil.suites.robustness: error: {err}", file=sys.stderr)
+                return EXIT_USAGE
         flag.finish()  # the sweep has ended: a signal from here on only lets the output complete
         if args.json:
             print(dumps_json(result))
         else:
             print(markdown(result))
             print(f"\n{len(result['runs'])} lock-step runs of {result['duration_s']:g} s at "
-                  f"{result['rate_hz']:g} Hz, seed {result['seed']}, {result['wall_seconds']:.0f} s")
+                  f"{result['rate_hz']:g} Hz, seed {result['seed']}, {result['wall_seconds']:.0f} s on "
+                  f"{result['backend']} ({result['workers']} workers)")
             if result["partial"]:
                 print(f"partial: stopped by {result['interrupted_by']} after {len(result['rows'])} of "
                       f"{len(AXES) + 1} rows")
     if result["partial"]:
         return 0
     return 0 if all(r["holds_at_required"] for r in result["rows"]) else 1
+
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

@@ -48,11 +48,9 @@ class Serial:
 
 
 def _worker_init() -> None:
-    """A pool worker leaves SIGINT to its parent (Ctrl-C in a terminal reaches the whole group) and keeps
-    its linear algebra on one thread (the workers already fill the cores)."""
+    """A pool worker leaves SIGINT to its parent (Ctrl-C in a terminal reaches the whole group)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    os.environ["OPENBLAS_NUM_THREADS"] = "1"
 
 
 class Pool:

@@ -16,7 +16,7 @@ from typing import Any
 
 from hil.sweep.backends import Backend
 from hil.sweep.execute import run_one
-from hil.sweep.spec import Sweep
+from hil.sweep.spec import RunSpec, Sweep
 from hil.sweep.store import RowWriter
 
 Progress = Callable[[int, int, int, float], None]  # done, total, failed, elapsed [s]
@@ -35,6 +35,13 @@ class SweepResult:
     backend: str = ""
     workers: int = 1
     failed: list[str] = field(default_factory=list)
+
+
+def map_rows(backend: Backend, specs: list[RunSpec]) -> list[dict[str, Any]]:
+    """The rows of ``specs`` in their order, run on ``backend`` (left open: rounds of an adaptive search
+    reuse it). Run ids must be distinct."""
+    rows = {row["run"]: row for row in backend.rows(run_one, specs)}
+    return [rows[s.run_id] for s in specs]
 
 
 def run_sweep(sweep: Sweep, backend: Backend, writer: RowWriter, *, progress: Progress | None = None,

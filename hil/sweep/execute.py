@@ -35,10 +35,24 @@ def run_kind(name: str, columns: tuple[str, ...]) -> Callable[[RunFn], RunFn]:
     return register
 
 
+# kinds that live in other modules: imported where a run needs them (a Dask worker imports nothing first)
+KIND_MODULES = {"fault": "hil.suites.faults"}
+
+
+def kind_function(kind: str) -> RunFn:
+    """The run function of ``kind``, importing the module that registers it if this process has not."""
+    if kind not in RUN_KINDS and kind in KIND_MODULES:
+        import importlib
+
+        importlib.import_module(KIND_MODULES[kind])
+    if kind not in RUN_KINDS:
+        raise KeyError(f"unknown run kind {kind!r}; known: {', '.join(sorted({*RUN_KINDS, *KIND_MODULES}))}")
+    return RUN_KINDS[kind]
+
+
 def columns_of(kind: str, axes: tuple[str, ...]) -> tuple[str, ...]:
     """The CSV header of a sweep of ``kind`` over ``axes``."""
-    if kind not in KIND_COLUMNS:
-        raise KeyError(f"unknown run kind {kind!r}; known: {', '.join(sorted(KIND_COLUMNS))}")
+    kind_function(kind)
     return ("run", "seed", *axes, *KIND_COLUMNS[kind], "error", "wall_s")
 
 
@@ -47,9 +61,9 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     t0 = time.perf_counter()
     row: dict[str, Any] = {"run": spec.run_id, "seed": spec.seed, **dict(spec.point)}
     try:
-        fn = RUN_KINDS[spec.kind]
-    except KeyError:
-        row["error"] = f"unknown run kind {spec.kind!r}"
+        fn = kind_function(spec.kind)
+    except (KeyError, ImportError) as err:
+        row["error"] = f"{type(err).__name__}: {err}"
     else:
         try:
             row.update(fn(spec))
@@ -141,8 +155,10 @@ def check_runs(specs: Sequence[RunSpec]) -> None:
     seen: set[tuple[Any, ...]] = set()
     for spec in specs:
         where = f"run {spec.run_id} ({', '.join(f'{k}={v}' for k, v in spec.point) or 'base'})"
-        if spec.kind not in RUN_KINDS:
-            raise HilError(f"{where}: unknown run kind {spec.kind!r}; known: {', '.join(sorted(RUN_KINDS))}")
+        try:
+            kind_function(spec.kind)
+        except KeyError as err:
+            raise HilError(f"{where}: {err.args[0]}") from None
         if not 0 < spec.duration <= 24 * 3600:
             raise HilError(f"{where}: duration {spec.duration:g} s outside (0, 86400]")
         key = (spec.params, spec.set_, spec.rig_set, spec.faults, spec.options)
