@@ -10,6 +10,7 @@ seconds on the rig's clock, passed in. Every received frame is counted under exa
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 
 import can
@@ -61,6 +62,7 @@ class EncoderNode(_Sender):
         self.hb_counter = 0
         self.sent: Counter[str] = Counter()
         self.last_sample: EncoderSample | None = None
+        self.sample_times = [math.nan] * 256  # when the sample of each counter value was taken [s]
 
     def make_sample(self, x: float, theta: float) -> EncoderSample:
         """The next sample for true position x [m] and angle theta [rad] (pure; advances the counter)."""
@@ -74,6 +76,7 @@ class EncoderNode(_Sender):
         sent_sample = False
         if self.sample_due.due(now):
             self.last_sample = self.make_sample(x, theta)
+            self.sample_times[self.last_sample.counter] = now
             self.send(self.last_sample, "EncoderSample")
             sent_sample = True
         if self.heartbeat_due.due(now):
@@ -96,6 +99,7 @@ class DriverNode(_Sender):
         self.stats: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
         self.last_command_time: float | None = None
+        self.last_command: MotorCommand | None = None  # the last command accepted
 
     def on_frame(self, frame: can.Message, now: float) -> str:
         """Handle one received frame at ``now``; returns the key it was counted under."""
@@ -111,6 +115,7 @@ class DriverNode(_Sender):
         verdict = self.driver.on_command(rec, now)
         if verdict == "ok":
             self.last_command_time = now
+            self.last_command = rec
         self.stats[verdict] += 1
         return verdict
 

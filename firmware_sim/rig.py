@@ -69,6 +69,9 @@ class Rig:
         self.held = hold != "off"
         self.releases = 0
         self.stalls: list[float] = []  # host stalls the rig's own clock paused through [s] (run_realtime)
+        # per accepted command: from the instant of the sample it answers (its SampleRef) to the moment the
+        # driver took it [s]; the sensor-to-actuator delay as the rig sees it
+        self.command_delays: list[float] = []
 
     @property
     def t(self) -> float:
@@ -119,7 +122,12 @@ class Rig:
     def handle(self, frame: can.Message, now: float) -> str:
         """A received frame at ``now``: integrate up to it, then let the driver node take it."""
         self.advance_to(now)
-        return self.driver_node.on_frame(frame, now)
+        verdict = self.driver_node.on_frame(frame, now)
+        if verdict == "ok":
+            sampled = self.encoder_node.sample_times[self.driver_node.last_command.sample_ref]  # type: ignore[union-attr]
+            if sampled == sampled:  # NaN before that counter value was ever sent
+                self.command_delays.append(now - sampled)
+        return verdict
 
     def poll(self, now: float) -> int:
         """Take every frame waiting on the bus at ``now``; returns how many."""

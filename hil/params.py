@@ -97,13 +97,15 @@ class Driver:
     """The motor driver node: v_limit [V] (symmetric clamp), watchdog [s] without a valid command.
 
     current_limit [A]: the amplifier's current limit; above it the power stage lowers its voltage so
-    that |i| stays at the limit (0 = unlimited).
+    that |i| stays at the limit (0 = unlimited). update_period [s]: the power stage's PWM update; a
+    received command acts from the next one (lock-step timing; 0 = at once; docs/rig.md).
     """
 
     v_limit: float = 10.0
     watchdog: float = 0.05
     counter_max_gap: int = 3
     current_limit: float = 0.0
+    update_period: float = 50e-6
 
 
 @dataclass(frozen=True)
@@ -147,12 +149,30 @@ class Limits:
 
 @dataclass(frozen=True)
 class Control:
-    """The LQR design: Q diagonal and R on [theta, theta_dot, x, x_dot], loop rate [Hz], input kind."""
+    """The LQR design: Q diagonal and R on [theta, theta_dot, x, x_dot], loop rate [Hz], input kind.
+
+    compute_latency [s]: in lock-step timing, the controller's command leaves this long after it read
+    the sample it answers (docs/rig.md).
+    """
 
     q: tuple[float, float, float, float] = (250.0, 0.0, 10.0, 0.0)
     r: float = 0.1
     rate: float = 1000.0
     input: str = "voltage"
+    compute_latency: float = 100e-6
+
+
+@dataclass(frozen=True)
+class Bus:
+    """The CAN bus as lock-step timing models it (docs/rig.md).
+
+    bitrate [bit/s]; load [-]: the share of the bus time a foreign node's periodic frames take (0 = none,
+    below 1); load_id: their 11-bit ID (the default 0x100 wins arbitration over every frame of ours).
+    """
+
+    bitrate: float = 1e6
+    load: float = 0.0
+    load_id: int = 0x100
 
 
 @dataclass(frozen=True)
@@ -180,6 +200,7 @@ class RigParams:
     limits: Limits = field(default_factory=Limits)
     control: Control = field(default_factory=Control)
     estimator: Estimator = field(default_factory=Estimator)
+    bus: Bus = field(default_factory=Bus)
 
 
 SECTIONS: dict[str, type] = {
@@ -191,6 +212,7 @@ SECTIONS: dict[str, type] = {
     "limits": Limits,
     "control": Control,
     "estimator": Estimator,
+    "bus": Bus,
 }
 INPUT_KINDS = ("force", "acceleration", "voltage")
 
@@ -277,7 +299,7 @@ def validate(p: RigParams) -> RigParams:
         "limits.x_max": p.limits.x_max, "limits.catch_angle": p.limits.catch_angle,
         "limits.stale_time": p.limits.stale_time, "control.r": p.control.r, "control.rate": p.control.rate,
         "estimator.force_noise": p.estimator.force_noise,
-        "estimator.meas_noise_scale": p.estimator.meas_noise_scale,
+        "estimator.meas_noise_scale": p.estimator.meas_noise_scale, "bus.bitrate": p.bus.bitrate,
     }
     for key, value in positive.items():
         if not value > 0:
@@ -286,7 +308,8 @@ def validate(p: RigParams) -> RigParams:
         "cartpole.b": p.cartpole.b, "cartpole.coulomb": p.cartpole.coulomb, "cartpole.stiction": p.cartpole.stiction,
         "cartpole.pivot_damping": p.cartpole.pivot_damping, "cartpole.pivot_coulomb": p.cartpole.pivot_coulomb,
         "drive.L": p.drive.L, "drive.rotor_inertia": p.drive.rotor_inertia,
-        "driver.current_limit": p.driver.current_limit,
+        "driver.current_limit": p.driver.current_limit, "driver.update_period": p.driver.update_period,
+        "control.compute_latency": p.control.compute_latency,
     }
     for key, value in non_negative.items():
         if value < 0:
@@ -305,6 +328,10 @@ def validate(p: RigParams) -> RigParams:
         raise ParamsError(f"limits.x_max ({p.limits.x_max} m) must be inside the end stops (+-{p.track.length / 2} m)")
     if p.limits.catch_angle > p.limits.theta_max:
         raise ParamsError("limits.catch_angle must not exceed limits.theta_max")
+    if not 0.0 <= p.bus.load < 1.0:
+        raise ParamsError(f"bus.load must be in [0, 1) (a share of the bus time), got {p.bus.load!r}")
+    if not 0 <= p.bus.load_id <= 0x7FF:
+        raise ParamsError(f"bus.load_id must be an 11-bit ID 0..0x7FF, got {p.bus.load_id!r}")
     if p.driver.counter_max_gap < 1 or p.driver.counter_max_gap > 14:
         raise ParamsError("driver.counter_max_gap must be in 1..14 (4-bit rolling counter)")
     return p
@@ -380,6 +407,28 @@ def override(p: RigParams, assignments: list[str]) -> RigParams:
             raise ParamsError(f"override {item!r}: unknown section {section!r}")
         p = replace(p, **{section: _update_section(getattr(p, section), section, {key: value})})
     return validate(p)
+
+
+def rig_override(p: RigParams, assignments: Sequence[str]) -> RigParams:
+    """The simulated rig: ``p`` with ``section.key=value`` ``assignments`` applied (``--rig-set``, the
+    robustness sweep's mismatch), named after it; ``p`` itself when there are none."""
+    if not assignments:
+        return p
+    return replace(override(p, list(assignments)), name=f"{p.name} (rig: {', '.join(assignments)})")
+
+
+def differences(design: RigParams, rig: RigParams) -> list[dict[str, Any]]:
+    """Every ``section.key`` where ``rig`` differs from ``design``: ``key``, ``design`` and ``rig`` values."""
+    out = []
+    for section in SECTIONS:
+        a, b = getattr(design, section), getattr(rig, section)
+        if a == b:
+            continue
+        for f in fields(a):
+            va, vb = getattr(a, f.name), getattr(b, f.name)
+            if va != vb:
+                out.append({"key": f"{section}.{f.name}", "design": va, "rig": vb})
+    return out
 
 
 def to_dict(p: RigParams) -> dict[str, Any]:

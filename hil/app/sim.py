@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 import uuid
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -25,8 +26,10 @@ from typing import Any
 import can
 import numpy as np
 
+from firmware_sim.bus_timing import BusSchedule, QueuedIO, frame_bits, next_update
 from firmware_sim.faults import Fault
 from firmware_sim.rig import Rig, run_realtime
+from hil import params as params_mod
 from hil.app.outcome import controller_outcome, is_balanced, settle_time
 from hil.control.angles import wrap_angle
 from hil.control.controller import Controller, Mode, Supervision
@@ -35,7 +38,7 @@ from hil.node.control_node import ControlNode
 from hil.node.rig_io import DROPPED, RigInterface
 from hil.node.telemetry import percentiles_us
 from hil.params import RigParams
-from hil.protocol import default_codec
+from hil.protocol import Codec, default_codec
 from hil.timing import LoopTiming, RealClock, SimClock, Tuning, run_fixed_rate, tuned
 from hil.transport import BusOptions, FrameIO, open_frame_io
 
@@ -59,6 +62,8 @@ class SimConfig:
     hold: str = "off"  # the rig's simulated assistant (firmware_sim.rig.Rig)
     recover: bool = False  # the controller re-arms after stale data or a limit
     switch_interval: float | None = None  # real time: the GIL hand-off [s] (None: RIG_THREAD_SWITCH_INTERVAL_S)
+    ideal_timing: bool = False  # lock-step: frames arrive at once and commands act at once (no bus timing)
+    rig_params: RigParams | None = None  # the simulated rig when it differs from the design's parameters
 
 
 @dataclass
@@ -79,22 +84,107 @@ def _trace_writer(path: str | None, bus: BusOptions, now: Callable[[], float]) -
     return tap, can.Logger(path)
 
 
+def _rig_params(p: RigParams, cfg: SimConfig) -> RigParams:
+    """The simulated rig's parameters: ``cfg.rig_params`` when the rig differs from the design's."""
+    return cfg.rig_params if cfg.rig_params is not None else p
+
+
+class _LockstepBus:
+    """Lock-step timing (:mod:`firmware_sim.bus_timing`): every frame crosses the modelled bus.
+
+    The rig's, the controller's and the foreign sender's frames wait in one :class:`BusSchedule` and go
+    to python-can's bus when their last bit has crossed it; the rig takes frames at its driver's next PWM
+    update after they arrived (``driver.update_period``). The encoder samples ``lead`` [s] before each
+    control deadline (the worst-case time of an EncoderSample frame: the controller is phase-locked to
+    the encoder as ``hil run`` is, and reads the sample at the deadline when nothing held it up); the
+    controller's frames are handed over ``control.compute_latency`` after its read.
+    """
+
+    def __init__(self, rp: RigParams, codec: Codec, rig_io: FrameIO, ctl_io: FrameIO, foreign: FrameIO | None,
+                 t0: float) -> None:
+        self.sched = BusSchedule(rp.bus.bitrate, t0=t0, load=rp.bus.load, load_id=rp.bus.load_id)
+        self.t0 = t0
+        self.pwm = rp.driver.update_period
+        self.latency = rp.control.compute_latency
+        self.polls: deque[float] = deque()  # the PWM updates at which the rig takes what has arrived
+        self.rig_tx = QueuedIO(rig_io, self.sched)
+        self.ctl_tx = QueuedIO(ctl_io, self.sched, arrived=self._arrived_for_rig)
+        self.foreign_tx = QueuedIO(foreign, self.sched, arrived=self._arrived_for_rig) if foreign is not None else None
+        self.lead = frame_bits(codec.frame_id("EncoderSample"), bytes(8), worst_case=True) / rp.bus.bitrate
+        self.rig: Rig | None = None
+
+    def attach(self, rig: Rig) -> None:
+        """Take ``rig`` (built on :attr:`rig_tx`) into the schedule: its encoder samples ``lead`` early."""
+        self.rig = rig
+        rig.encoder_node.sample_due.next = self.t0 - self.lead
+
+    def _arrived_for_rig(self, t: float) -> None:
+        when = next_update(t, self.t0, self.pwm)
+        if not self.polls or self.polls[-1] != when:
+            self.polls.append(when)
+
+    def run_until(self, t: float) -> None:
+        """Everything up to ``t``: the rig's sends, frames crossing the bus, the rig taking its frames.
+
+        On a tie the rig's sends come first (they take part in the arbitration at that instant); a frame
+        that would start exactly at ``t`` waits for the controller's frames handed over at ``t``.
+        """
+        rig, sched, polls, rig_tx = self.rig, self.sched, self.polls, self.rig_tx
+        assert rig is not None
+        end = t + 1e-12
+        while True:
+            tr = rig.next_due()
+            tb = sched.next_event()
+            tp = polls[0] if polls else math.inf
+            if tr <= end and tr <= tb and tr <= tp:
+                rig_tx.t = tr
+                rig.tick(tr)
+            elif tb <= tp and (tb < t or (tb <= end and sched.busy)):
+                sched.step()
+            elif tp <= end:
+                polls.popleft()
+                rig.poll(tp)
+            else:
+                return
+
+    def flush(self) -> None:
+        """Deliver every frame of ours still queued (the safe stop at the end), and let the rig take them."""
+        sched, polls, rig = self.sched, self.polls, self.rig
+        assert rig is not None
+        while sched.waiting() or polls:
+            tb = sched.next_event() if sched.waiting() else math.inf
+            if polls and polls[0] <= tb:
+                rig.poll(polls.popleft())
+            else:
+                sched.step()
+
+
 def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             should_stop: Callable[[], bool] | None = None) -> SimResult:
-    """Run rig + controller for ``cfg.duration`` seconds; returns telemetry, counters and a summary."""
+    """Run rig + controller for ``cfg.duration`` seconds; returns telemetry, counters and a summary.
+
+    ``p`` is what the controller believes (supervision limits, calibration); the rig is ``cfg.rig_params``
+    when set (a mismatch between design and rig), else ``p`` too.
+    """
     codec = default_codec()
     channel = f"hil-sim-{uuid.uuid4().hex[:12]}"
     clock = SimClock() if cfg.lockstep else RealClock(spin=cfg.spin)
     bus = BusOptions.virtual(channel)
+    rp = _rig_params(p, cfg)
     # in real time both sides use the bus's own receive stamps (a frame's age is then real)
     ctl_io = open_frame_io(bus, clock.now, backend_stamps=not cfg.lockstep)
     rig_io = open_frame_io(bus, clock.now, backend_stamps=not cfg.lockstep)
     tap, logger = _trace_writer(cfg.trace, bus, clock.now)
     foreign = open_frame_io(bus, clock.now) if cfg.inject is not None else None
     t0 = clock.now()
-    rig = Rig(p, rig_io, codec=codec, theta0=cfg.theta0, x0=cfg.x0, disturbance_std=cfg.disturbance,
-              seed=cfg.seed, t0=t0, faults=cfg.faults, hold=cfg.hold)
-    node = ControlNode(RigInterface(ctl_io, codec, p.encoders),
+    timed = _LockstepBus(rp, codec, rig_io, ctl_io, foreign, t0) if cfg.lockstep and not cfg.ideal_timing else None
+    rig = Rig(rp, timed.rig_tx if timed is not None else rig_io, codec=codec, theta0=cfg.theta0, x0=cfg.x0,
+              disturbance_std=cfg.disturbance, seed=cfg.seed, t0=t0, faults=cfg.faults, hold=cfg.hold)
+    if timed is not None:
+        timed.attach(rig)
+    ctl_side: Any = timed.ctl_tx if timed is not None else ctl_io
+    foreign_side: Any = timed.foreign_tx if timed is not None else foreign
+    node = ControlNode(RigInterface(ctl_side, codec, p.encoders),
                        Controller(design, Supervision.from_params(p), recover=cfg.recover))
     period = 1.0 / cfg.rate
     truth = node.telemetry.truth
@@ -102,7 +192,30 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     stop_requested = should_stop or (lambda: False)
     wall0 = time.perf_counter()
     try:
-        if cfg.lockstep:
+        if cfg.lockstep and timed is not None:
+            ctl_tx = timed.ctl_tx
+            latency = timed.latency
+
+            def cycle(k: int, t: float) -> bool:
+                # the rig, the bus and the driver's PWM updates up to this deadline, then the controller
+                timed.run_until(t)
+                rig.advance_to(t)
+                if foreign_side is not None:
+                    foreign_side.t = t
+                    for msg in cfg.inject(k, t):
+                        foreign_side.send_message(msg)
+                ctl_tx.t = t + latency
+                node.cycle(t, period)
+                truth.append(rig.plant.s.mech)
+                applied.append(rig.driver.output(rig.plant.s.at_stop))
+                if tap is not None:
+                    while (m := tap.bus.recv(0)) is not None:
+                        m.timestamp = t
+                        logger.on_message_received(m)
+                return True
+
+            timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=t0, should_stop=stop_requested)
+        elif cfg.lockstep:
 
             def cycle(k: int, t: float) -> bool:
                 # the rig's events up to this deadline (the command of the last cycle was taken then)
@@ -147,7 +260,12 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             finally:
                 if notifier is not None:
                     notifier.stop()
-        if cfg.lockstep:
+        if timed is not None:
+            now = clock.now()
+            ctl_tx.t = now + latency
+            node.safe_stop(now, "end of run")
+            timed.flush()
+        elif cfg.lockstep:
             node.safe_stop(clock.now(), "end of run")
             rig.poll(clock.now())
     finally:
@@ -164,6 +282,9 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                 io.shutdown()
     wall = time.perf_counter() - wall0
     summary = summarize(node, rig, timing, sim_seconds=timing.cycles * period, wall_seconds=wall, rate=cfg.rate)
+    summary["timing_model"] = timing_model(rp, cfg, timed)
+    summary["sensor_to_actuator_delay_us"] = delay_summary(rig.command_delays)
+    summary["rig_differences"] = params_mod.differences(p, rp)
     return SimResult(node=node, rig=rig, timing=timing, summary=summary)
 
 
@@ -196,6 +317,29 @@ def rig_in_thread(rig: Rig, clock: Any, node: ControlNode, *,
         done.set()
         thread.join(timeout=2.0)
         sys.setswitchinterval(saved)
+
+
+def timing_model(rp: RigParams, cfg: SimConfig, timed: _LockstepBus | None) -> dict[str, Any]:
+    """What the run's timing was: ``ideal`` (lock-step, zero delay), ``bus`` (lock-step over the modelled
+    bus, with its figures and the share of the bus time frames took) or ``real time``."""
+    if timed is None:
+        return {"kind": "ideal" if cfg.lockstep else "real time"}
+    sched = timed.sched
+    span = sched._free - timed.t0 + timed.lead
+    return {"kind": "bus", "bitrate_bit_s": rp.bus.bitrate, "foreign_load": rp.bus.load,
+            "foreign_load_id": rp.bus.load_id, "compute_latency_s": rp.control.compute_latency,
+            "pwm_update_period_s": rp.driver.update_period, "sample_lead_s": timed.lead,
+            "frames_on_wire": sched.sent, "foreign_frames_on_wire": sched.foreign_sent,
+            "bus_busy_fraction": sched.busy_time / span if span > 0 else 0.0}
+
+
+def delay_summary(delays: list[float]) -> dict[str, float | int]:
+    """p50 and max [us] of the sensor-to-actuator delays [s] (from the encoder sample's instant to the
+    driver taking the command that answers it), and how many commands they cover."""
+    if not delays:
+        return {"p50": math.nan, "max": math.nan, "commands": 0}
+    v = np.asarray(delays)
+    return {"p50": float(np.percentile(v, 50) * 1e6), "max": float(v.max() * 1e6), "commands": int(v.size)}
 
 
 def frame_counts(node: ControlNode, rig: Rig) -> dict[str, Any]:

@@ -1,0 +1,298 @@
+"""CAN bus timing for lock-step runs: how long a frame is on the wire, and when it reaches the others.
+
+Pure arithmetic (ISO 11898-1 classic frames): :func:`frame_bits` counts a frame's bits from its start of
+frame through the interframe space, with the stuff bits it really has (computed from its bits, CRC
+included) or the most it could have. An 8-byte data frame with an 11-bit ID is 111 bits plus 0-24 stuff
+bits (111-135 us at 1 Mbit/s), with a 29-bit ID 131 plus 0-29.
+
+:class:`BusSchedule` is the wire itself: frames wait from the moment their sender hands them over
+(``ready`` [s]); when the bus goes idle the lowest ID among the waiting frames wins arbitration and is
+sent whole (a frame in transmission is never pre-empted); a receiver has it at the end of its last bit.
+An optional foreign node loads the bus with periodic frames of one ID (``load`` = their share of the
+bus time), on the wire only: every node of ours filters that ID out, as the kernel filters do on a rig.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import can
+
+# bits after the CRC, never stuffed: CRC delimiter, ACK slot, ACK delimiter, 7 EOF, 3 interframe space
+_TAIL_BITS = 13
+# an error frame as the wire sees it: 6-bit error flag, 8-bit delimiter, interframe space
+ERROR_FRAME_BITS = 6 + 8 + 3
+_CRC15_POLY = 0x4599
+
+
+def _crc15_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte << 7
+        for _ in range(8):
+            crc = ((crc << 1) ^ _CRC15_POLY) if crc & 0x4000 else crc << 1
+        table.append(crc & 0x7FFF)
+    return tuple(table)
+
+
+_CRC15 = _crc15_table()
+
+
+def crc15_bits(value: int, nbits: int) -> int:
+    """CAN's CRC-15 (polynomial 0x4599, initial 0) of the ``nbits`` bits of ``value``, most significant first."""
+    crc = 0
+    lead = nbits % 8
+    for i in range(nbits - 1, nbits - 1 - lead, -1):  # the bits before the byte-aligned rest, one by one
+        top = ((value >> i) & 1) ^ ((crc >> 14) & 1)
+        crc = ((crc << 1) & 0x7FFF) ^ (_CRC15_POLY if top else 0)
+    rest = nbits - lead
+    for byte in (value & ((1 << rest) - 1)).to_bytes(rest // 8, "big"):
+        crc = ((crc << 8) & 0x7FFF) ^ _CRC15[((crc >> 7) ^ byte) & 0xFF]
+    return crc
+
+
+# Bit stuffing as a state machine: the state is (last bit, run length 1..4) packed as last * 5 + run, 0 at
+# the start of frame. After five equal bits the transmitter inserts one of the other value, which then
+# starts a run of its own (ISO 11898-1, 10.5).
+def _stuff_bit(state: int, bit: int) -> tuple[int, int]:
+    last, run = divmod(state, 5)
+    run = run + 1 if run and bit == last else 1
+    if run == 5:
+        return (1 - bit) * 5 + 1, 1
+    return bit * 5 + run, 0
+
+
+def _stuff_table() -> tuple[int, ...]:
+    table = []
+    for state in range(10):
+        for byte in range(256):
+            s, n = state, 0
+            for i in range(7, -1, -1):
+                s, k = _stuff_bit(s, (byte >> i) & 1)
+                n += k
+            table.append(n * 16 + s)
+    return tuple(table)
+
+
+_STUFF = _stuff_table()
+
+
+def stuff_bits(value: int, nbits: int) -> int:
+    """How many stuff bits a transmitter inserts into the ``nbits`` bits of ``value`` (most significant first)."""
+    state, total = 0, 0
+    lead = nbits % 8
+    for i in range(nbits - 1, nbits - 1 - lead, -1):
+        state, k = _stuff_bit(state, (value >> i) & 1)
+        total += k
+    rest = nbits - lead
+    for byte in (value & ((1 << rest) - 1)).to_bytes(rest // 8, "big"):
+        entry = _STUFF[state * 256 + byte]
+        total += entry >> 4
+        state = entry & 15
+    return total
+
+
+def worst_stuff_bits(nbits: int) -> int:
+    """The most stuff bits ``nbits`` stuffed bits can need: one per four after the first, (n - 1) // 4."""
+    return (nbits - 1) // 4
+
+
+def frame_bits(
+    arbitration_id: int,
+    data: bytes,
+    *,
+    extended: bool = False,
+    remote: bool = False,
+    dlc: int | None = None,
+    worst_case: bool = False,
+) -> int:
+    """Bits a classic CAN frame occupies the bus for, interframe space and stuff bits included.
+
+    ``data`` is the payload (a remote frame sends none; its ``dlc`` still goes out). With ``worst_case``
+    the stuff bits are the most the frame's length allows, otherwise the ones its bits really need.
+    """
+    n = len(data) if dlc is None else dlc
+    payload = b"" if remote else bytes(data)
+    if extended:  # SOF, ID[28:18], SRR, IDE, ID[17:0], RTR, r1, r0, DLC
+        head = ((arbitration_id >> 18) & 0x7FF) << 27 | 0b11 << 25 | (arbitration_id & 0x3FFFF) << 7
+        head |= int(remote) << 6 | (n & 0xF)
+        head_bits = 39
+    else:  # SOF, ID, RTR, IDE, r0, DLC
+        head = (arbitration_id & 0x7FF) << 7 | int(remote) << 6 | (n & 0xF)
+        head_bits = 19
+    body_bits = head_bits + 8 * len(payload)
+    stuffed_bits = body_bits + 15
+    if worst_case:
+        extra = worst_stuff_bits(stuffed_bits)
+    else:
+        body = (head << 8 * len(payload)) | int.from_bytes(payload, "big")
+        extra = stuff_bits((body << 15) | crc15_bits(body, body_bits), stuffed_bits)
+    return stuffed_bits + extra + _TAIL_BITS
+
+
+def message_bits(msg: can.Message, *, worst_case: bool = False) -> int:
+    """:func:`frame_bits` of a python-can message; an error frame counts :data:`ERROR_FRAME_BITS`."""
+    if msg.is_error_frame:
+        return ERROR_FRAME_BITS
+    if msg.is_fd:
+        raise ValueError("CAN FD frames are not modelled (two bitrates, another CRC)")
+    return frame_bits(
+        msg.arbitration_id,
+        bytes(msg.data),
+        extended=msg.is_extended_id,
+        remote=msg.is_remote_frame,
+        dlc=msg.dlc,
+        worst_case=worst_case,
+    )
+
+
+def frame_time(arbitration_id: int, data: bytes, bitrate: float, **kwargs: Any) -> float:
+    """Seconds the frame occupies the bus at ``bitrate`` [bit/s] (:func:`frame_bits` over the bitrate)."""
+    return frame_bits(arbitration_id, data, **kwargs) / bitrate
+
+
+class BusSchedule:
+    """One CAN bus in simulated time: frames queue, win arbitration by lowest ID, arrive at their end.
+
+    ``queue(ready, id, bits, deliver)`` hands a frame over at ``ready`` [s]; ``deliver(t)`` is called when
+    its last bit has crossed the bus (:meth:`step`). The caller moves time forward: :meth:`next_event` is
+    the next moment something happens (a frame ends, or a waiting frame starts on an idle bus), and
+    :meth:`step` makes it happen. A start is decided only once time has reached it, so a frame queued
+    later but ready by then still takes part in that arbitration. ``busy`` says whether the next event
+    ends a frame (True) or starts one (False).
+
+    Foreign load: with ``load`` (0 <= load < 1) a foreign node offers a frame of ``load_id`` with
+    ``load_bits`` bits every ``load_bits / (bitrate * load)`` seconds from ``t0``; it goes nowhere. Before any frame the bus is idle.
+    """
+
+    def __init__(
+        self, bitrate: float, *, t0: float = 0.0, load: float = 0.0, load_id: int = 0x100, load_bits: int | None = None
+    ) -> None:
+        if not bitrate > 0:
+            raise ValueError(f"bitrate must be > 0, got {bitrate!r}")
+        if not 0.0 <= load < 1.0:
+            raise ValueError(f"load must be in [0, 1), got {load!r}")
+        self.bit_time = 1.0 / bitrate
+        self._pending: list[list[Any]] = []  # [ready, id, seq, duration, deliver]; a handful at most
+        self._seq = 0
+        self._free = -math.inf  # the bus is idle from this time on (it has been idle before the run)
+        self._current: list[Any] | None = None  # [end, deliver] of the frame on the wire
+        self.busy = False
+        self.sent = 0
+        self.foreign_sent = 0
+        self.busy_time = 0.0
+        self.load_id = load_id
+        self._load_bits = load_bits if load_bits is not None else frame_bits(load_id, bytes(range(8)))
+        self._load_period = self._load_bits * self.bit_time / load if load > 0 else math.inf
+        if load > 0:
+            self._queue_load(t0)
+
+    def _queue_load(self, ready: float) -> None:
+        self._pending.append([ready, self.load_id, -1, self._load_bits * self.bit_time, None])
+
+    def queue(self, ready: float, arbitration_id: int, bits: int, deliver: Callable[[float], Any]) -> None:
+        """A frame of ``bits`` bits handed over at ``ready`` [s]; ``deliver(t)`` runs when it has arrived at ``t``."""
+        self._seq += 1
+        self._pending.append([ready, arbitration_id, self._seq, bits * self.bit_time, deliver])
+
+    def next_event(self) -> float:
+        """When the next frame ends (``busy``) or the next waiting frame starts [s]; inf when nothing waits."""
+        if self._current is not None:
+            return self._current[0]
+        if not self._pending:
+            return math.inf
+        return max(self._free, min(f[0] for f in self._pending))
+
+    def step(self) -> None:
+        """Make the event of :meth:`next_event` happen: deliver the frame that ends, or start the winner."""
+        cur = self._current
+        if cur is not None:
+            self._current = None
+            self.busy = False
+            self._free = cur[0]
+            if cur[1] is not None:
+                self.sent += 1
+                cur[1](cur[0])
+            return
+        start = self.next_event()
+        if start == math.inf:
+            return
+        best = None
+        for f in self._pending:
+            if f[0] <= start and (best is None or (f[1], f[2]) < (best[1], best[2])):
+                best = f
+        assert best is not None
+        self._pending.remove(best)
+        self._current = [start + best[3], best[4]]
+        self.busy = True
+        self.busy_time += best[3]
+        if best[4] is None:  # the foreign node offers its next frame a period after this one was due
+            self.foreign_sent += 1
+            self._queue_load(best[0] + self._load_period)
+
+    def waiting(self) -> int:
+        """Frames of ours queued or on the wire (the foreign load's are not counted)."""
+        n = sum(1 for f in self._pending if f[4] is not None)
+        return n + (1 if self._current is not None and self._current[1] is not None else 0)
+
+
+class QueuedIO:
+    """A FrameIO whose sends go to a :class:`BusSchedule` first and to the real bus when they arrive.
+
+    ``t`` [s] is the moment the owner hands its frames over (the caller sets it before the owner runs);
+    receiving goes straight to the wrapped FrameIO. Sends always succeed here: a refusal of the real
+    bus is still counted by the wrapped FrameIO when the frame arrives. ``arrived(t)``, when given, is
+    told the arrival time [s] of each frame after it went to the real bus.
+    """
+
+    def __init__(self, io: Any, schedule: BusSchedule, arrived: Callable[[float], Any] | None = None) -> None:
+        self.io = io
+        self.schedule = schedule
+        self.arrived = arrived
+        self.t = 0.0
+        self.recv = io.recv
+        self.stats = io.stats
+        self.bus = io.bus
+
+    def send(self, arbitration_id: int, data: bytes) -> bool:
+        """Queue one classic 11-bit data frame at ``self.t``."""
+        data = bytes(data)
+        send, arrived = self.io.send, self.arrived
+
+        def deliver(t: float) -> None:
+            send(arbitration_id, data)
+            if arrived is not None:
+                arrived(t)
+
+        self.schedule.queue(self.t, arbitration_id, frame_bits(arbitration_id, data), deliver)
+        return True
+
+    def send_message(self, msg: can.Message) -> bool:
+        """Queue any python-can message (error frames win arbitration: they do not take part in it)."""
+        prio = -1 if msg.is_error_frame else msg.arbitration_id
+        send, arrived = self.io.send_message, self.arrived
+
+        def deliver(t: float) -> None:
+            send(msg)
+            if arrived is not None:
+                arrived(t)
+
+        self.schedule.queue(self.t, prio, message_bits(msg), deliver)
+        return True
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.io, name)
+
+    def shutdown(self) -> None:
+        """Shut the wrapped FrameIO down."""
+        self.io.shutdown()
+
+
+def next_update(t: float, t0: float, period: float) -> float:
+    """The first update instant at or after ``t`` [s] on a grid of ``period`` [s] from ``t0`` (``t`` if 0)."""
+    if period <= 0:
+        return t
+    k = math.ceil((t - t0) / period - 1e-9)
+    return t0 + k * period
