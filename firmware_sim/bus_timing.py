@@ -164,7 +164,8 @@ class BusSchedule:
     ends a frame (True) or starts one (False).
 
     Foreign load: with ``load`` (0 <= load < 1) a foreign node offers a frame of ``load_id`` with
-    ``load_bits`` bits every ``load_bits / (bitrate * load)`` seconds from ``t0``; it goes nowhere. Before any frame the bus is idle.
+    ``load_bits`` bits every ``load_bits / (bitrate * load)`` seconds from ``t0``; it goes nowhere.
+    Before any frame the bus is idle.
     """
 
     def __init__(

@@ -35,19 +35,30 @@ class _Sender:
 
 
 class Periodic:
-    """A schedule of absolute due times with a fixed period [s]; ``due(now)`` says whether to send."""
+    """A schedule of absolute due times with a fixed period [s]; ``due(now)`` says whether to send.
+
+    The n-th due time is ``start + n * period``, computed, not summed: a grid of 10 ms stays on exact
+    multiples (a window from 2.0 s to 2.5 s holds 50 of them, not 51 by an accumulated rounding error).
+    """
 
     def __init__(self, period: float, start: float = 0.0) -> None:
         self.period = period
+        self.restart(start)
+
+    def restart(self, start: float) -> None:
+        """Make ``start`` [s] the next due time and the origin of the grid."""
+        self._start = start
+        self._n = 0
         self.next = start
 
     def due(self, now: float) -> bool:
         """True once per period; skips missed periods rather than bursting."""
         if now + 1e-12 < self.next:
             return False
-        self.next += self.period
+        self._n += 1
+        self.next = self._start + self._n * self.period
         if self.next <= now:
-            self.next = now + self.period
+            self.restart(now + self.period)
         return True
 
 

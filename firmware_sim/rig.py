@@ -57,7 +57,7 @@ class Rig:
             self.faults.attach(self)
         for periodic in (self.encoder_node.sample_due, self.encoder_node.heartbeat_due,
                          self.driver_node.status_due, self.driver_node.heartbeat_due):
-            periodic.next = t0
+            periodic.restart(t0)
         self.disturbance_std = disturbance_std
         self._rng = random.Random(seed)
         self._disturbance = 0.0

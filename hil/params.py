@@ -409,11 +409,23 @@ def override(p: RigParams, assignments: list[str]) -> RigParams:
     return validate(p)
 
 
+# What the simulated rig reads of a parameter set (the rest is the controller's: limits, design, estimator).
+RIG_SECTIONS = ("cartpole", "drive", "driver", "encoders", "track", "bus")
+RIG_KEYS = ("control.compute_latency",)
+
+
 def rig_override(p: RigParams, assignments: Sequence[str]) -> RigParams:
     """The simulated rig: ``p`` with ``section.key=value`` ``assignments`` applied (``--rig-set``, the
-    robustness sweep's mismatch), named after it; ``p`` itself when there are none."""
+    robustness sweep's mismatch), named after it; ``p`` itself when there are none. An assignment to a
+    parameter the rig never reads (the controller's limits, design, estimator) is an error."""
     if not assignments:
         return p
+    for item in assignments:
+        lhs = item.split("=", 1)[0].strip()
+        if "." in lhs and "=" in item and lhs.split(".", 1)[0] not in RIG_SECTIONS and lhs not in RIG_KEYS \
+                and lhs.split(".", 1)[0] in SECTIONS:
+            raise ParamsError(f"rig override {item!r}: the simulated rig does not use {lhs} (the controller's; "
+                              "use --set to change the design)")
     return replace(override(p, list(assignments)), name=f"{p.name} (rig: {', '.join(assignments)})")
 
 

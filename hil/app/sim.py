@@ -116,7 +116,7 @@ class _LockstepBus:
     def attach(self, rig: Rig) -> None:
         """Take ``rig`` (built on :attr:`rig_tx`) into the schedule: its encoder samples ``lead`` early."""
         self.rig = rig
-        rig.encoder_node.sample_due.next = self.t0 - self.lead
+        rig.encoder_node.sample_due.restart(self.t0 - self.lead)
 
     def _arrived_for_rig(self, t: float) -> None:
         when = next_update(t, self.t0, self.pwm)
@@ -264,7 +264,10 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             now = clock.now()
             ctl_tx.t = now + latency
             node.safe_stop(now, "end of run")
+            # what was still on the wire at the end arrives; the controller takes it in as it does
+            # every frame (counted), the rig at its PWM updates
             timed.flush()
+            node.rig.read(now)
         elif cfg.lockstep:
             node.safe_stop(clock.now(), "end of run")
             rig.poll(clock.now())

@@ -22,6 +22,23 @@ from hil.cli.args import (
 from hil.cli.design import add_design_arguments, design_from_args
 from hil.cli.report import print_summary
 from hil.errors import HilError
+from hil.params import rig_override
+
+
+def print_timing_and_rig(summary: dict[str, Any]) -> None:
+    """The text lines for the timing model, the sensor-to-actuator delay and each rig difference."""
+    tm = summary.get("timing_model", {})
+    if tm.get("kind") == "bus":
+        print(f"{'timing':22s} bus {tm['bitrate_bit_s'] / 1e3:g} kbit/s, {tm['bus_busy_fraction']:.0%} busy "
+              f"(foreign {tm['foreign_load']:.0%}), compute {tm['compute_latency_s'] * 1e6:g} us, "
+              f"PWM update {tm['pwm_update_period_s'] * 1e6:g} us")
+    elif tm:
+        print(f"{'timing':22s} {tm['kind']}")
+    d = summary.get("sensor_to_actuator_delay_us")
+    if d and d.get("commands"):
+        print(f"{'sensor_to_actuator_us':22s} p50 {d['p50']:.1f}  max {d['max']:.1f}")
+    for diff in summary.get("rig_differences", []):
+        print(f"{'rig differs':22s} {diff['key']}: design {diff['design']!r}, rig {diff['rig']!r}")
 
 
 def register(sub: Any) -> argparse.ArgumentParser:
@@ -34,6 +51,15 @@ def register(sub: Any) -> argparse.ArgumentParser:
     s.add_argument("--theta0", type=finite, default=0.2, help="initial pendulum angle from upright [rad]")
     s.add_argument("--x0", type=finite, default=0.0, help="initial cart position [m]")
     s.add_argument("--lockstep", action="store_true", help="simulated clock: deterministic, as fast as the CPU")
+    s.add_argument("--ideal-timing", action="store_true",
+                   help="lock-step without bus timing: every frame arrives at once, commands act at once "
+                        "(default: frames cross the modelled bus; docs/rig.md)")
+    s.add_argument("--rig-set", dest="rig_overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="change the simulated rig alone, e.g. cartpole.coulomb=0.5; the design keeps --params/--set "
+                        "(repeatable; the summary lists the differences)")
+    s.add_argument("--bus-load", type=number_in(0.0, 0.95, ""), default=None, metavar="FRACTION",
+                   help="lock-step: a foreign node's frames take this share of the bus time (the same as "
+                        "--rig-set bus.load=FRACTION; their ID: bus.load_id, default 0x100, wins over ours)")
     s.add_argument("--seed", type=int, default=0, help="random seed (disturbances)")
     s.add_argument("--disturbance", type=non_negative, default=0.0, help="random force on the cart, std [N]")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -55,6 +81,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
     check_run_outputs(args)
     p = params_from_args(args)
     check_x0(args.x0, p)
+    rig_sets = list(args.rig_overrides) + ([f"bus.load={args.bus_load!r}"] if args.bus_load is not None else [])
+    p_rig = rig_override(p, rig_sets)
+    if p_rig is not p:
+        check_x0(args.x0, p_rig)
+    if args.ideal_timing and not args.lockstep:
+        raise HilError("--ideal-timing is a lock-step option (add --lockstep); real-time runs have real timing")
     faults = faults_from_args(args)
     for f in faults:
         if f.start >= args.duration:
@@ -65,7 +97,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     stop_reason = install_stop_signals()
     cfg = SimConfig(duration=args.duration, theta0=args.theta0, x0=args.x0, rate=rate, lockstep=args.lockstep,
                     seed=args.seed, disturbance=args.disturbance, trace=args.trace, faults=faults,
-                    hold=args.hold, recover=args.recover)
+                    hold=args.hold, recover=args.recover, ideal_timing=args.ideal_timing,
+                    rig_params=p_rig if p_rig is not p else None)
     result = run_sim(p, d, cfg, should_stop=lambda: bool(stop_reason))
     if stop_reason:
         result.summary["interrupted_by"] = stop_reason[0]
@@ -76,6 +109,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
         plot_run(result.node.telemetry.array(), args.plot, title=f"hil sim: {p.name}, {rate:g} Hz")
     print_summary(result.summary, args.json)
+    if not args.json:
+        print_timing_and_rig(result.summary)
     if stop_reason:
         return EXIT_OK
     return EXIT_OK if result.summary["balanced"] else EXIT_NOT_BALANCED
