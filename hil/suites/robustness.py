@@ -154,7 +154,7 @@ def scaled_rig(p: RigParams, param: str, factor: float) -> RigParams:
         values["J"] = cp.J * factor
     elif param == "l":
         values["J"] = cp.J * factor**2
-    return params_mod.override(p, [f"cartpole.{k}={v!r}" for k, v in values.items()])
+    return params_mod.rig_override(p, [f"cartpole.{k}={v!r}" for k, v in values.items()])
 
 
 @dataclass
@@ -166,11 +166,14 @@ class Sweep:
     duration: float = DURATION
     seed: int = SEED
     runs: list[dict[str, Any]] = field(default_factory=list)
+    rig_set: tuple[str, ...] = ()  # --rig-set assignments every run's rig gets on top (params.rig_override)
 
     def run(self, p_rig: RigParams, faults: list, *, label: str, value: Any) -> dict[str, Any]:
         """One lock-step run of ``p_rig`` with ``faults`` under the nominal design; its outcome."""
-        cfg = SimConfig(duration=self.duration, theta0=0.2, seed=self.seed, faults=faults, rate=1.0 / self.design.dt)
-        res = run_sim(p_rig, self.design, cfg)
+        p_rig = params_mod.rig_override(p_rig, self.rig_set)
+        cfg = SimConfig(duration=self.duration, theta0=0.2, seed=self.seed, faults=faults, rate=1.0 / self.design.dt,
+                        rig_params=p_rig)
+        res = run_sim(self.p, self.design, cfg)
         s, caught = res.summary, res.node.ctl.balance_start is not None
         failure = None if s["balanced"] else why_not_balanced(s, caught=caught)
         out = {"axis": label, "value": value, "balanced": s["balanced"], "final_mode": s["final_mode"],
