@@ -133,3 +133,57 @@ def test_the_rig_thread_gets_the_gil_handed_over_quickly_and_the_interval_is_res
     assert res.summary["cycles"] > 0
     assert seen and all(v == pytest.approx(RIG_THREAD_SWITCH_INTERVAL_S, rel=1e-3) for v in seen)  # microseconds inside
     assert sys.getswitchinterval() == before
+
+
+# -- lock-step timing (issue 9): frames cross the modelled bus unless the run asks for ideal timing ------------
+
+
+def delay_bounds(bitrate: float, p: params.RigParams = P) -> tuple[float, float]:
+    """The sensor-to-actuator delay on an otherwise quiet bus [us], from the arithmetic: the sample is taken one
+    worst-case EncoderSample before the read, the command leaves the compute latency after it, crosses the bus in
+    111-135 bit times and acts at the next PWM update."""
+    lead = 135 / bitrate
+    arrive_lo, arrive_hi = p.control.compute_latency + 111 / bitrate, p.control.compute_latency + 135 / bitrate
+    return (lead + arrive_lo) * 1e6, (lead + arrive_hi + p.driver.update_period) * 1e6
+
+
+@pytest.mark.parametrize("bitrate", [1e6, 500e3])
+def test_the_sensor_to_actuator_delay_is_what_the_bus_arithmetic_says(bitrate):
+    rig = params.rig_override(P, [f"bus.bitrate={bitrate!r}"])
+    res = run_sim(P, cached_design("default"), SimConfig(duration=2.0, rig_params=rig))
+    s = res.summary
+    assert s["balanced"], s["reason"]
+    lo, hi = delay_bounds(bitrate)
+    d = s["sensor_to_actuator_delay_us"]
+    assert lo <= d["p50"] <= hi, (lo, d, hi)
+    assert d["commands"] >= 2000
+    tm = s["timing_model"]
+    assert tm["kind"] == "bus" and tm["bitrate_bit_s"] == bitrate
+    # two frames per millisecond and the rest: about 27 % of 1 Mbit/s, twice that at 500 kbit/s
+    assert 0.2 * 1e6 / bitrate < tm["bus_busy_fraction"] < 0.35 * 1e6 / bitrate
+
+
+def test_ideal_timing_is_todays_zero_delay_loop():
+    res = run_sim(P, cached_design("default"), SimConfig(duration=2.0, ideal_timing=True))
+    s = res.summary
+    assert s["timing_model"] == {"kind": "ideal"}
+    assert s["sensor_to_actuator_delay_us"]["max"] == pytest.approx(0.0, abs=1e-6)
+    assert s["balanced"] and s["frames"]["controller"]["received"]["EncoderSample"] == 2000
+
+
+def test_timed_and_ideal_runs_catch_alike_and_the_delay_costs_little():
+    ideal = run_sim(P, cached_design("default"), SimConfig(duration=4.0, ideal_timing=True)).summary
+    timed = run_sim(P, cached_design("default"), SimConfig(duration=4.0)).summary
+    assert ideal["balanced"] and timed["balanced"]
+    assert timed["settle_time_s"] == pytest.approx(ideal["settle_time_s"], rel=0.3)
+    assert timed["max_abs_x_m"] == pytest.approx(ideal["max_abs_x_m"], rel=0.3)
+
+
+def test_a_loaded_slow_bus_delays_but_the_loop_still_holds():
+    rig = params.rig_override(P, ["bus.bitrate=500e3", "bus.load=0.3"])
+    s = run_sim(P, cached_design("default"), SimConfig(duration=3.0, rig_params=rig)).summary
+    assert s["balanced"], s["reason"]
+    lo, _ = delay_bounds(500e3)
+    assert s["sensor_to_actuator_delay_us"]["p50"] >= lo
+    assert s["timing_model"]["foreign_frames_on_wire"] > 0
+    assert s["timing_model"]["bus_busy_fraction"] > 0.3 + 0.4  # the foreign share on top of ours
