@@ -61,11 +61,11 @@ class CartPole:
 
 @dataclass(frozen=True)
 class Drive:
-    """The DC torque motor, gearbox and belt pulley that push the cart.
+    """The DC torque motor, gearbox and pinion (rack and pinion, or a belt pulley of that radius) that push the cart.
 
     R: armature resistance [ohm]; L: armature inductance [H] (0 = ignore); Kt: torque constant
-    [N m/A]; Ke: back-EMF constant [V s/rad]; gear_ratio: motor turns per pulley turn [-];
-    pulley_radius [m]; rotor_inertia [kg m^2].
+    [N m/A]; Ke: back-EMF constant [V s/rad]; gear_ratio: motor turns per pinion turn [-];
+    pulley_radius: the pinion's (or pulley's) radius [m]; rotor_inertia [kg m^2].
     """
 
     R: float = 2.6
@@ -233,13 +233,35 @@ def _seed_000() -> RigParams:
 def _default() -> RigParams:
     """A realistic lab rig: teaching-rig cart and pendulum on an IP02-style motor, gearbox and pinion.
 
-    Cart friction is the IP02's equivalent viscous damping (4.3 N s/m, belt and bearings).
+    Cart friction is the IP02's equivalent viscous damping (4.3 N s/m, rack, pinion and bearings).
     The 10 V driver limit keeps the stall current (10 V / 2.6 ohm = 3.8 A) under a 4 A amplifier.
     """
     return RigParams(name="default", cartpole=CartPole(M=1.096, m=0.109, l=0.25, J=0.0034, b=4.3, g=9.81))
 
 
-PRESETS = {"default": _default, "seed-001": _seed_001, "seed-000": _seed_000}
+# Quanser's IP02 has no published dry friction figure for the cart; this is an estimate (docs/rig.md): a
+# break-away command of about 0.25 V, the dead band small geared DC drives of this size show, times the
+# drive's 1.72 N/V stall force; kinetic friction below it in the issue's 1.3 ratio. Replace it with a fit.
+IP02_STICTION_N = 0.45
+IP02_COULOMB_N = 0.35
+
+
+def _quanser_ip02() -> RigParams:
+    """Quanser's IP02 linear cart with the long (24 inch) pendulum, from its published figures (docs/rig.md).
+
+    Cart 0.57 kg (no extra weight), Beq 4.3 N s/m; pendulum 0.23 kg, centre of mass 0.3302 m from the
+    pivot, J 7.88e-3 kg m^2 about it, pivot damping Bp 0.0024 N m s/rad; the drive's defaults are the IP02's
+    motor, 3.71 gearbox and 6.35 mm pinion (rack and pinion); encoders 22.75 um/count and 4096 counts/rev;
+    0.814 m track; a VoltPAQ amplifier's 4 A, the command clamped to 10 V and the cart to 0.3 m and the
+    pendulum to 20 degrees as Quanser's labs do. Dry friction: the estimate :data:`IP02_COULOMB_N`.
+    """
+    cp = CartPole(M=0.57, m=0.23, l=0.3302, J=7.88e-3, b=4.3, g=9.81, coulomb=IP02_COULOMB_N,
+                  stiction=IP02_STICTION_N, pivot_damping=0.0024)
+    return RigParams(name="quanser-ip02", cartpole=cp, driver=Driver(v_limit=10.0, current_limit=4.0),
+                     limits=Limits(theta_max=math.radians(20.0), x_max=0.30, catch_angle=0.3))
+
+
+PRESETS = {"default": _default, "seed-001": _seed_001, "seed-000": _seed_000, "quanser-ip02": _quanser_ip02}
 
 
 def preset(name: str) -> RigParams:

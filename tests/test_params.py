@@ -111,3 +111,54 @@ def test_negative_friction_or_current_limit_is_an_error_naming_the_key(key):
 def test_stiction_below_coulomb_is_an_error_naming_stiction():
     with pytest.raises(ParamsError, match=r"cartpole\.stiction .* must be >= cartpole\.coulomb"):
         params.override(params.load("default"), ["cartpole.coulomb=1.0", "cartpole.stiction=0.5"])
+
+
+def test_timing_figures_default_to_a_1_mbit_bus_100_us_compute_and_a_20_khz_pwm():
+    p = params.load("default")
+    assert p.bus.bitrate == 1e6 and p.bus.load == 0.0
+    assert p.control.compute_latency == 100e-6 and p.driver.update_period == 50e-6
+    p2 = params.override(p, ["bus.bitrate=500e3", "bus.load=0.5", "bus.load_id=0x700", "control.compute_latency=0"])
+    assert (p2.bus.bitrate, p2.bus.load, p2.bus.load_id, p2.control.compute_latency) == (500e3, 0.5, 0x700, 0.0)
+
+
+@pytest.mark.parametrize("item, key", [
+    ("bus.bitrate=0", "bus.bitrate"), ("bus.load=1", "bus.load"), ("bus.load=-0.1", "bus.load"),
+    ("bus.load_id=2048", "bus.load_id"), ("control.compute_latency=-1e-6", "control.compute_latency"),
+    ("driver.update_period=-1e-6", "driver.update_period"),
+])
+def test_bad_timing_figures_are_errors_naming_the_key(item, key):
+    with pytest.raises(ParamsError, match=key.replace(".", r"\.")):
+        params.override(params.load("default"), [item])
+
+
+def test_the_quanser_ip02_preset_carries_quansers_published_figures():
+    p = params.load("quanser-ip02")
+    cp = p.cartpole
+    assert (cp.M, cp.m, cp.l, cp.J, cp.b, cp.pivot_damping) == (0.57, 0.23, 0.3302, 7.88e-3, 4.3, 0.0024)
+    # the long pendulum is nearly a uniform rod of twice the pivot-to-centre length, J = m (2 l)^2 / 12 (the
+    # published figure is 6 % below that)
+    rod = params.CartPole.uniform_rod_inertia(cp.m, cp.l)
+    assert abs(cp.J - rod) < 0.1 * rod
+    assert p.drive.force_per_volt == pytest.approx(1.72, abs=0.01)  # Quanser's F = 1.72 N/V at stall
+    assert p.drive.back_emf_damping == pytest.approx(7.72, abs=0.02)
+    assert p.track.length == 0.814 and p.encoders.cart_m_per_count == 22.75e-6
+    assert p.encoders.pend_rad_per_count == pytest.approx(2 * math.pi / 4096)
+    assert p.driver.current_limit == 4.0 and p.driver.v_limit == 10.0
+    assert p.limits.x_max == 0.30 and p.limits.theta_max == pytest.approx(math.radians(20))
+    # the estimated dry friction: a break-away force of a fraction of a volt's worth, kinetic friction below it
+    assert 0 < cp.coulomb < cp.stiction < 0.5 * p.drive.force_per_volt
+
+
+def test_the_quanser_ip02_preset_designs_a_stable_loop_that_balances_its_frictionless_rig():
+    from hil.app.sim import SimConfig, run_sim
+    from hil.control.design import make_design
+
+    p = params.load("quanser-ip02")
+    d = make_design(p)
+    assert max(abs(z) for z in d.poles_d) < 1.0
+    # with the estimated dry friction today's controller takes the held cart for a stuck encoder (issue 9's
+    # controller side); without it the loop catches and holds
+    rig = params.rig_override(p, ["cartpole.coulomb=0", "cartpole.stiction=0"])
+    s = run_sim(p, d, SimConfig(duration=4.0, rig_params=rig)).summary
+    assert s["balanced"], s["reason"]
+    assert s["max_abs_x_m"] < p.limits.x_max
