@@ -99,6 +99,43 @@ def worst_stuff_bits(nbits: int) -> int:
     return (nbits - 1) // 4
 
 
+def _stuff7_table() -> tuple[int, ...]:
+    table = []
+    for state in range(10):
+        for bits in range(128):
+            s, n = state, 0
+            for i in range(6, -1, -1):
+                s, k = _stuff_bit(s, (bits >> i) & 1)
+                n += k
+            table.append(n * 16 + s)
+    return tuple(table)
+
+
+_STUFF7 = _stuff7_table()
+# (ID, DLC, extended, remote) -> (header bits, CRC register, stuffing state, stuff bits) after the header
+_HEADERS: dict[tuple[int, int, bool, bool], tuple[int, int, int, int]] = {}
+_HEADERS_MAX = 4096
+
+
+def _header(arbitration_id: int, n: int, extended: bool, remote: bool) -> tuple[int, int, int, int]:
+    """The header's bits through the CRC register and the stuffing state machine, one bit at a time."""
+    if extended:  # SOF, ID[28:18], SRR, IDE, ID[17:0], RTR, r1, r0, DLC
+        head = ((arbitration_id >> 18) & 0x7FF) << 27 | 0b11 << 25 | (arbitration_id & 0x3FFFF) << 7
+        nbits = 39
+    else:  # SOF, ID, RTR, IDE, r0, DLC
+        head = (arbitration_id & 0x7FF) << 7
+        nbits = 19
+    head |= int(remote) << 6 | (n & 0xF)
+    crc, state, total = 0, 0, 0
+    for i in range(nbits - 1, -1, -1):
+        bit = (head >> i) & 1
+        top = bit ^ ((crc >> 14) & 1)
+        crc = ((crc << 1) & 0x7FFF) ^ (_CRC15_POLY if top else 0)
+        state, k = _stuff_bit(state, bit)
+        total += k
+    return nbits, crc, state, total
+
+
 def frame_bits(
     arbitration_id: int,
     data: bytes,
@@ -111,25 +148,32 @@ def frame_bits(
     """Bits a classic CAN frame occupies the bus for, interframe space and stuff bits included.
 
     ``data`` is the payload (a remote frame sends none; its ``dlc`` still goes out). With ``worst_case``
-    the stuff bits are the most the frame's length allows, otherwise the ones its bits really need.
+    the stuff bits are the most the frame's length allows, otherwise the ones its bits really need: the
+    header's effect on the CRC and the stuffing is kept per ID and length, the data and the CRC go a byte
+    at a time through tables (a few microseconds a frame: this runs for every frame of a lock-step run).
     """
     n = len(data) if dlc is None else dlc
-    payload = b"" if remote else bytes(data)
-    if extended:  # SOF, ID[28:18], SRR, IDE, ID[17:0], RTR, r1, r0, DLC
-        head = ((arbitration_id >> 18) & 0x7FF) << 27 | 0b11 << 25 | (arbitration_id & 0x3FFFF) << 7
-        head |= int(remote) << 6 | (n & 0xF)
-        head_bits = 39
-    else:  # SOF, ID, RTR, IDE, r0, DLC
-        head = (arbitration_id & 0x7FF) << 7 | int(remote) << 6 | (n & 0xF)
-        head_bits = 19
-    body_bits = head_bits + 8 * len(payload)
-    stuffed_bits = body_bits + 15
+    payload = b"" if remote else data
+    key = (arbitration_id, n, extended, remote)
+    head = _HEADERS.get(key)
+    if head is None:
+        head = _header(arbitration_id, n, extended, remote)
+        if len(_HEADERS) < _HEADERS_MAX:
+            _HEADERS[key] = head
+    nbits, crc, state, total = head
+    stuffed_bits = nbits + 8 * len(payload) + 15
     if worst_case:
-        extra = worst_stuff_bits(stuffed_bits)
-    else:
-        body = (head << 8 * len(payload)) | int.from_bytes(payload, "big")
-        extra = stuff_bits((body << 15) | crc15_bits(body, body_bits), stuffed_bits)
-    return stuffed_bits + extra + _TAIL_BITS
+        return stuffed_bits + worst_stuff_bits(stuffed_bits) + _TAIL_BITS
+    table, crc_table = _STUFF, _CRC15
+    for byte in payload:
+        crc = ((crc << 8) & 0x7FFF) ^ crc_table[((crc >> 7) ^ byte) & 0xFF]
+        entry = table[state * 256 + byte]
+        total += entry >> 4
+        state = entry & 15
+    entry = table[state * 256 + (crc >> 7)]
+    total += entry >> 4
+    total += _STUFF7[(entry & 15) * 128 + (crc & 0x7F)] >> 4
+    return stuffed_bits + total + _TAIL_BITS
 
 
 def message_bits(msg: can.Message, *, worst_case: bool = False) -> int:
@@ -259,7 +303,8 @@ class QueuedIO:
 
     def send(self, arbitration_id: int, data: bytes) -> bool:
         """Queue one classic 11-bit data frame at ``self.t``."""
-        data = bytes(data)
+        if type(data) is not bytes:
+            data = bytes(data)  # the sender may reuse its buffer before the frame goes out
         send, arrived = self.io.send, self.arrived
 
         def deliver(t: float) -> None:
