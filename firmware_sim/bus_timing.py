@@ -246,9 +246,11 @@ class BusSchedule:
         """When the next frame ends (``busy``) or the next waiting frame starts [s]; inf when nothing waits."""
         if self._current is not None:
             return self._current[0]
-        if not self._pending:
+        pending = self._pending
+        if not pending:
             return math.inf
-        return max(self._free, min(f[0] for f in self._pending))
+        first = pending[0][0] if len(pending) == 1 else min(f[0] for f in pending)
+        return first if first > self._free else self._free
 
     def step(self) -> None:
         """Make the event of :meth:`next_event` happen: deliver the frame that ends, or start the winner."""
@@ -276,6 +278,11 @@ class BusSchedule:
         if best[4] is None:  # the foreign node offers its next frame a period after this one was due
             self.foreign_sent += 1
             self._queue_load(best[0] + self._load_period)
+
+    @property
+    def idle_since(self) -> float:
+        """When the last frame ended [s] (-inf before the first)."""
+        return self._free
 
     def waiting(self) -> int:
         """Frames of ours queued or on the wire (the foreign load's are not counted)."""

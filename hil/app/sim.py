@@ -3,8 +3,10 @@
 Both sides go through the same codec, nodes and hardware interface as on a real bus. Two ways to run:
 
 - lock-step (``lockstep=True``): a :class:`SimClock`; each control period the rig first runs every
-  event due up to the deadline (encoder samples, status, heartbeats), then the controller cycles, then
-  the rig takes the command. Deterministic and as fast as the CPU allows.
+  event due up to the deadline (encoder samples, status, heartbeats), then the controller cycles. By
+  default every frame crosses a modelled bus (:class:`_LockstepBus`: frame times, arbitration, compute
+  latency, the driver's PWM update; docs/rig.md); with ``ideal_timing`` frames arrive at once and the rig
+  takes the command at the deadline. Deterministic and as fast as the CPU allows.
 - real time: the rig runs its own loop in a thread (:func:`firmware_sim.rig.run_realtime`) and the
   controller runs :func:`hil.timing.run_fixed_rate` on a :class:`RealClock` in the calling thread.
 """
@@ -132,13 +134,14 @@ class _LockstepBus:
         rig, sched, polls, rig_tx = self.rig, self.sched, self.polls, self.rig_tx
         assert rig is not None
         end = t + 1e-12
+        tr = rig.next_due()  # changes only when the rig ticks
         while True:
-            tr = rig.next_due()
             tb = sched.next_event()
             tp = polls[0] if polls else math.inf
             if tr <= end and tr <= tb and tr <= tp:
                 rig_tx.t = tr
                 rig.tick(tr)
+                tr = rig.next_due()
             elif tb <= tp and (tb < t or (tb <= end and sched.busy)):
                 sched.step()
             elif tp <= end:
@@ -328,7 +331,7 @@ def timing_model(rp: RigParams, cfg: SimConfig, timed: _LockstepBus | None) -> d
     if timed is None:
         return {"kind": "ideal" if cfg.lockstep else "real time"}
     sched = timed.sched
-    span = sched._free - timed.t0 + timed.lead
+    span = sched.idle_since - timed.t0 + timed.lead
     return {"kind": "bus", "bitrate_bit_s": rp.bus.bitrate, "foreign_load": rp.bus.load,
             "foreign_load_id": rp.bus.load_id, "compute_latency_s": rp.control.compute_latency,
             "pwm_update_period_s": rp.driver.update_period, "sample_lead_s": timed.lead,
