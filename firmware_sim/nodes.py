@@ -10,6 +10,7 @@ seconds on the rig's clock, passed in. Every received frame is counted under exa
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 
 import can
@@ -34,19 +35,30 @@ class _Sender:
 
 
 class Periodic:
-    """A schedule of absolute due times with a fixed period [s]; ``due(now)`` says whether to send."""
+    """A schedule of absolute due times with a fixed period [s]; ``due(now)`` says whether to send.
+
+    The n-th due time is ``start + n * period``, computed, not summed: a grid of 10 ms stays on exact
+    multiples (a window from 2.0 s to 2.5 s holds 50 of them, not 51 by an accumulated rounding error).
+    """
 
     def __init__(self, period: float, start: float = 0.0) -> None:
         self.period = period
+        self.restart(start)
+
+    def restart(self, start: float) -> None:
+        """Make ``start`` [s] the next due time and the origin of the grid."""
+        self._start = start
+        self._n = 0
         self.next = start
 
     def due(self, now: float) -> bool:
         """True once per period; skips missed periods rather than bursting."""
         if now + 1e-12 < self.next:
             return False
-        self.next += self.period
+        self._n += 1
+        self.next = self._start + self._n * self.period
         if self.next <= now:
-            self.next = now + self.period
+            self.restart(now + self.period)
         return True
 
 
@@ -61,6 +73,7 @@ class EncoderNode(_Sender):
         self.hb_counter = 0
         self.sent: Counter[str] = Counter()
         self.last_sample: EncoderSample | None = None
+        self.sample_times = [math.nan] * 256  # when the sample of each counter value was taken [s]
 
     def make_sample(self, x: float, theta: float) -> EncoderSample:
         """The next sample for true position x [m] and angle theta [rad] (pure; advances the counter)."""
@@ -74,6 +87,7 @@ class EncoderNode(_Sender):
         sent_sample = False
         if self.sample_due.due(now):
             self.last_sample = self.make_sample(x, theta)
+            self.sample_times[self.last_sample.counter] = now
             self.send(self.last_sample, "EncoderSample")
             sent_sample = True
         if self.heartbeat_due.due(now):
@@ -96,6 +110,7 @@ class DriverNode(_Sender):
         self.stats: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
         self.last_command_time: float | None = None
+        self.last_command: MotorCommand | None = None  # the last command accepted
 
     def on_frame(self, frame: can.Message, now: float) -> str:
         """Handle one received frame at ``now``; returns the key it was counted under."""
@@ -111,6 +126,7 @@ class DriverNode(_Sender):
         verdict = self.driver.on_command(rec, now)
         if verdict == "ok":
             self.last_command_time = now
+            self.last_command = rec
         self.stats[verdict] += 1
         return verdict
 

@@ -61,11 +61,11 @@ class CartPole:
 
 @dataclass(frozen=True)
 class Drive:
-    """The DC torque motor, gearbox and belt pulley that push the cart.
+    """The DC torque motor, gearbox and pinion (rack and pinion, or a belt pulley of that radius) that push the cart.
 
     R: armature resistance [ohm]; L: armature inductance [H] (0 = ignore); Kt: torque constant
-    [N m/A]; Ke: back-EMF constant [V s/rad]; gear_ratio: motor turns per pulley turn [-];
-    pulley_radius [m]; rotor_inertia [kg m^2].
+    [N m/A]; Ke: back-EMF constant [V s/rad]; gear_ratio: motor turns per pinion turn [-];
+    pulley_radius: the pinion's (or pulley's) radius [m]; rotor_inertia [kg m^2].
     """
 
     R: float = 2.6
@@ -97,13 +97,15 @@ class Driver:
     """The motor driver node: v_limit [V] (symmetric clamp), watchdog [s] without a valid command.
 
     current_limit [A]: the amplifier's current limit; above it the power stage lowers its voltage so
-    that |i| stays at the limit (0 = unlimited).
+    that |i| stays at the limit (0 = unlimited). update_period [s]: the power stage's PWM update; a
+    received command acts from the next one (lock-step timing; 0 = at once; docs/rig.md).
     """
 
     v_limit: float = 10.0
     watchdog: float = 0.05
     counter_max_gap: int = 3
     current_limit: float = 0.0
+    update_period: float = 50e-6
 
 
 @dataclass(frozen=True)
@@ -147,12 +149,30 @@ class Limits:
 
 @dataclass(frozen=True)
 class Control:
-    """The LQR design: Q diagonal and R on [theta, theta_dot, x, x_dot], loop rate [Hz], input kind."""
+    """The LQR design: Q diagonal and R on [theta, theta_dot, x, x_dot], loop rate [Hz], input kind.
+
+    compute_latency [s]: in lock-step timing, the controller's command leaves this long after it read
+    the sample it answers (docs/rig.md).
+    """
 
     q: tuple[float, float, float, float] = (250.0, 0.0, 10.0, 0.0)
     r: float = 0.1
     rate: float = 1000.0
     input: str = "voltage"
+    compute_latency: float = 100e-6
+
+
+@dataclass(frozen=True)
+class Bus:
+    """The CAN bus as lock-step timing models it (docs/rig.md).
+
+    bitrate [bit/s]; load [-]: the share of the bus time a foreign node's periodic frames take (0 = none,
+    below 1); load_id: their 11-bit ID (the default 0x100 wins arbitration over every frame of ours).
+    """
+
+    bitrate: float = 1e6
+    load: float = 0.0
+    load_id: int = 0x100
 
 
 @dataclass(frozen=True)
@@ -180,6 +200,7 @@ class RigParams:
     limits: Limits = field(default_factory=Limits)
     control: Control = field(default_factory=Control)
     estimator: Estimator = field(default_factory=Estimator)
+    bus: Bus = field(default_factory=Bus)
 
 
 SECTIONS: dict[str, type] = {
@@ -191,6 +212,7 @@ SECTIONS: dict[str, type] = {
     "limits": Limits,
     "control": Control,
     "estimator": Estimator,
+    "bus": Bus,
 }
 INPUT_KINDS = ("force", "acceleration", "voltage")
 
@@ -211,13 +233,35 @@ def _seed_000() -> RigParams:
 def _default() -> RigParams:
     """A realistic lab rig: teaching-rig cart and pendulum on an IP02-style motor, gearbox and pinion.
 
-    Cart friction is the IP02's equivalent viscous damping (4.3 N s/m, belt and bearings).
+    Cart friction is the IP02's equivalent viscous damping (4.3 N s/m, rack, pinion and bearings).
     The 10 V driver limit keeps the stall current (10 V / 2.6 ohm = 3.8 A) under a 4 A amplifier.
     """
     return RigParams(name="default", cartpole=CartPole(M=1.096, m=0.109, l=0.25, J=0.0034, b=4.3, g=9.81))
 
 
-PRESETS = {"default": _default, "seed-001": _seed_001, "seed-000": _seed_000}
+# Quanser's IP02 has no published dry friction figure for the cart; this is an estimate (docs/rig.md): a
+# break-away command of about 0.25 V, the dead band small geared DC drives of this size show, times the
+# drive's 1.72 N/V stall force; kinetic friction below it in the issue's 1.3 ratio. Replace it with a fit.
+IP02_STICTION_N = 0.45
+IP02_COULOMB_N = 0.35
+
+
+def _quanser_ip02() -> RigParams:
+    """Quanser's IP02 linear cart with the long (24 inch) pendulum, from its published figures (docs/rig.md).
+
+    Cart 0.57 kg (no extra weight), Beq 4.3 N s/m; pendulum 0.23 kg, centre of mass 0.3302 m from the
+    pivot, J 7.88e-3 kg m^2 about it, pivot damping Bp 0.0024 N m s/rad; the drive's defaults are the IP02's
+    motor, 3.71 gearbox and 6.35 mm pinion (rack and pinion); encoders 22.75 um/count and 4096 counts/rev;
+    0.814 m track; a VoltPAQ amplifier's 4 A, the command clamped to 10 V and the cart to 0.3 m and the
+    pendulum to 20 degrees as Quanser's labs do. Dry friction: the estimate :data:`IP02_COULOMB_N`.
+    """
+    cp = CartPole(M=0.57, m=0.23, l=0.3302, J=7.88e-3, b=4.3, g=9.81, coulomb=IP02_COULOMB_N,
+                  stiction=IP02_STICTION_N, pivot_damping=0.0024)
+    return RigParams(name="quanser-ip02", cartpole=cp, driver=Driver(v_limit=10.0, current_limit=4.0),
+                     limits=Limits(theta_max=math.radians(20.0), x_max=0.30, catch_angle=0.3))
+
+
+PRESETS = {"default": _default, "seed-001": _seed_001, "seed-000": _seed_000, "quanser-ip02": _quanser_ip02}
 
 
 def preset(name: str) -> RigParams:
@@ -277,7 +321,7 @@ def validate(p: RigParams) -> RigParams:
         "limits.x_max": p.limits.x_max, "limits.catch_angle": p.limits.catch_angle,
         "limits.stale_time": p.limits.stale_time, "control.r": p.control.r, "control.rate": p.control.rate,
         "estimator.force_noise": p.estimator.force_noise,
-        "estimator.meas_noise_scale": p.estimator.meas_noise_scale,
+        "estimator.meas_noise_scale": p.estimator.meas_noise_scale, "bus.bitrate": p.bus.bitrate,
     }
     for key, value in positive.items():
         if not value > 0:
@@ -286,7 +330,8 @@ def validate(p: RigParams) -> RigParams:
         "cartpole.b": p.cartpole.b, "cartpole.coulomb": p.cartpole.coulomb, "cartpole.stiction": p.cartpole.stiction,
         "cartpole.pivot_damping": p.cartpole.pivot_damping, "cartpole.pivot_coulomb": p.cartpole.pivot_coulomb,
         "drive.L": p.drive.L, "drive.rotor_inertia": p.drive.rotor_inertia,
-        "driver.current_limit": p.driver.current_limit,
+        "driver.current_limit": p.driver.current_limit, "driver.update_period": p.driver.update_period,
+        "control.compute_latency": p.control.compute_latency,
     }
     for key, value in non_negative.items():
         if value < 0:
@@ -305,6 +350,10 @@ def validate(p: RigParams) -> RigParams:
         raise ParamsError(f"limits.x_max ({p.limits.x_max} m) must be inside the end stops (+-{p.track.length / 2} m)")
     if p.limits.catch_angle > p.limits.theta_max:
         raise ParamsError("limits.catch_angle must not exceed limits.theta_max")
+    if not 0.0 <= p.bus.load < 1.0:
+        raise ParamsError(f"bus.load must be in [0, 1) (a share of the bus time), got {p.bus.load!r}")
+    if not 0 <= p.bus.load_id <= 0x7FF:
+        raise ParamsError(f"bus.load_id must be an 11-bit ID 0..0x7FF, got {p.bus.load_id!r}")
     if p.driver.counter_max_gap < 1 or p.driver.counter_max_gap > 14:
         raise ParamsError("driver.counter_max_gap must be in 1..14 (4-bit rolling counter)")
     return p
@@ -380,6 +429,40 @@ def override(p: RigParams, assignments: list[str]) -> RigParams:
             raise ParamsError(f"override {item!r}: unknown section {section!r}")
         p = replace(p, **{section: _update_section(getattr(p, section), section, {key: value})})
     return validate(p)
+
+
+# What the simulated rig reads of a parameter set (the rest is the controller's: limits, design, estimator).
+RIG_SECTIONS = ("cartpole", "drive", "driver", "encoders", "track", "bus")
+RIG_KEYS = ("control.compute_latency",)
+
+
+def rig_override(p: RigParams, assignments: Sequence[str]) -> RigParams:
+    """The simulated rig: ``p`` with ``section.key=value`` ``assignments`` applied (``--rig-set``, the
+    robustness sweep's mismatch), named after it; ``p`` itself when there are none. An assignment to a
+    parameter the rig never reads (the controller's limits, design, estimator) is an error."""
+    if not assignments:
+        return p
+    for item in assignments:
+        lhs = item.split("=", 1)[0].strip()
+        if "." in lhs and "=" in item and lhs.split(".", 1)[0] not in RIG_SECTIONS and lhs not in RIG_KEYS \
+                and lhs.split(".", 1)[0] in SECTIONS:
+            raise ParamsError(f"rig override {item!r}: the simulated rig does not use {lhs} (the controller's; "
+                              "use --set to change the design)")
+    return replace(override(p, list(assignments)), name=f"{p.name} (rig: {', '.join(assignments)})")
+
+
+def differences(design: RigParams, rig: RigParams) -> list[dict[str, Any]]:
+    """Every ``section.key`` where ``rig`` differs from ``design``: ``key``, ``design`` and ``rig`` values."""
+    out = []
+    for section in SECTIONS:
+        a, b = getattr(design, section), getattr(rig, section)
+        if a == b:
+            continue
+        for f in fields(a):
+            va, vb = getattr(a, f.name), getattr(b, f.name)
+            if va != vb:
+                out.append({"key": f"{section}.{f.name}", "design": va, "rig": vb})
+    return out
 
 
 def to_dict(p: RigParams) -> dict[str, Any]:
