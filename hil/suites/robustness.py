@@ -214,7 +214,7 @@ def scale_overrides(p: RigParams, factors: dict[str, float]) -> list[str]:
 
 def scaled_rig(p: RigParams, param: str, factor: float) -> RigParams:
     """The rig with ``cartpole.<param>`` scaled by ``factor`` (and J with it: m -> J m, l -> J l^2)."""
-    return params_mod.override(p, scale_overrides(p, {param: factor}))
+    return params_mod.rig_override(p, scale_overrides(p, {param: factor}))
 
 
 @dataclass
@@ -229,6 +229,7 @@ class Runs:
     duration: float = DURATION
     seed: int = SEED
     runs: list[dict[str, Any]] = field(default_factory=list)
+    rig_set: tuple[str, ...] = ()  # --rig-set assignments every run's rig gets on top (params.rig_override)
 
     def spec(self, axis: Axis | None, value: Any) -> RunSpec:
         """The run of ``axis`` at ``value`` (``axis`` None: ``value`` is the corner's factors)."""
@@ -244,7 +245,8 @@ class Runs:
             rig_set = scale_overrides(self.p, {axis.kind.split(":", 1)[1]: value})
         else:
             raise ValueError(f"unknown axis kind {axis.kind!r}")
-        return RunSpec(index=len(self.runs), params=self.params, set_=self.overrides, rig_set=tuple(rig_set),
+        return RunSpec(index=len(self.runs), params=self.params, set_=self.overrides,
+                       rig_set=(*self.rig_set, *rig_set),
                        faults=faults, theta0=0.2, duration=self.duration, seed=self.seed)
 
     def batch(self, points: list[tuple[str, Axis | None, Any]]) -> list[dict[str, Any]]:

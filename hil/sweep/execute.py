@@ -21,7 +21,7 @@ RunFn = Callable[[RunSpec], dict[str, Any]]
 RUN_KINDS: dict[str, RunFn] = {}
 KIND_COLUMNS: dict[str, tuple[str, ...]] = {}
 NONDETERMINISTIC = ("wall_s",)  # columns that differ between two runs of the same spec
-SIM_OPTIONS = {"recover": bool, "hold": str, "rate": float, "q": list, "r": float}
+SIM_OPTIONS = {"recover": bool, "hold": str, "rate": float, "q": list, "r": float, "ideal_timing": bool}
 
 
 def run_kind(name: str, columns: tuple[str, ...]) -> Callable[[RunFn], RunFn]:
@@ -107,8 +107,8 @@ SIM_COLUMNS = ("balanced", "caught", "outcome", "final_mode", "reason", "settle_
 
 @run_kind("sim", SIM_COLUMNS)
 def run_sim_kind(spec: RunSpec) -> dict[str, Any]:
-    """A lock-step run of the rig (``params`` + ``set_`` + ``rig_set``) under the design of ``params`` +
-    ``set_``: catch from ``theta0``, balance for ``duration``."""
+    """A lock-step run of the rig (``params`` + ``set_`` + ``rig_set``) under the design and controller of
+    ``params`` + ``set_``: catch from ``theta0``, balance for ``duration``."""
     from firmware_sim.faults import parse_fault
     from hil import params as params_mod
     from hil.app.outcome import why_not_balanced
@@ -118,11 +118,12 @@ def run_sim_kind(spec: RunSpec) -> dict[str, Any]:
     q = tuple(float(v) for v in opts["q"]) if "q" in opts else None
     design = _design(spec.params, spec.set_, opts.get("rate"), q, opts.get("r"))
     p = params_mod.load(spec.params, spec.set_)
-    p_rig = params_mod.override(p, list(spec.rig_set)) if spec.rig_set else p
     cfg = SimConfig(duration=spec.duration, theta0=spec.theta0, x0=spec.x0, rate=1.0 / design.dt, lockstep=True,
                     seed=spec.seed, disturbance=spec.disturbance, faults=[parse_fault(f) for f in spec.faults],
-                    hold=opts.get("hold", "off"), recover=bool(opts.get("recover", False)))
-    res = run_sim(p_rig, design, cfg)
+                    hold=opts.get("hold", "off"), recover=bool(opts.get("recover", False)),
+                    rig_params=params_mod.rig_override(p, spec.rig_set) if spec.rig_set else None,
+                    ideal_timing=bool(opts.get("ideal_timing", False)))
+    res = run_sim(p, design, cfg)
     s = res.summary
     caught = res.node.ctl.balance_start is not None
     return {
@@ -168,7 +169,7 @@ def check_runs(specs: Sequence[RunSpec]) -> None:
         try:
             p = params_mod.load(spec.params, spec.set_)
             if spec.rig_set:
-                p = params_mod.override(p, list(spec.rig_set))
+                p = params_mod.rig_override(p, spec.rig_set)
             faults = [parse_fault(f) for f in spec.faults]
             if spec.kind == "sim":
                 sim_options(spec)
