@@ -11,7 +11,8 @@ import pytest
 from hil import params
 from hil.app.sim import SimConfig, run_sim
 from hil.errors import ParamsError
-from hil.suites.robustness import Sweep, scaled_rig
+from hil.suites.robustness import AXES, Runs, scaled_rig
+from hil.sweep.backends import Serial
 from tests.conftest import cached_design
 
 P = params.preset("default")
@@ -54,10 +55,11 @@ def test_the_rig_runs_its_own_parameters_while_the_controller_keeps_the_design()
 def test_the_robustness_sweep_uses_the_same_mechanism():
     assert scaled_rig(P, "m", 1.2).cartpole.m == pytest.approx(P.cartpole.m * 1.2)
     assert [d["key"] for d in params.differences(P, scaled_rig(P, "l", 0.8))] == ["cartpole.l", "cartpole.J"]
-    sweep = Sweep(P, cached_design("default"), duration=1.0, rig_set=("cartpole.coulomb=0.1",))
-    out = sweep.run(P, [], label="rig-set", value=0.1)
+    runs = Runs("default", (), P, Serial(), duration=1.0, rig_set=("cartpole.coulomb=0.1",))
+    assert runs.spec(AXES[0], 0.1).rig_set == ("cartpole.coulomb=0.1",)
+    (out,) = runs.batch([("rig-set", AXES[0], 0.1)])
     assert out["final_mode"] in ("balancing", "stopped", "fault")  # it ran, under the design it was given
-    assert len(sweep.runs) == 1
+    assert len(runs.runs) == 1
 
 
 def hil_sim(*args: str) -> subprocess.CompletedProcess:

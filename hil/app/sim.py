@@ -188,7 +188,8 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     ctl_side: Any = timed.ctl_tx if timed is not None else ctl_io
     foreign_side: Any = timed.foreign_tx if timed is not None else foreign
     node = ControlNode(RigInterface(ctl_side, codec, p.encoders),
-                       Controller(design, Supervision.from_params(p), recover=cfg.recover))
+                       Controller(design, Supervision.from_params(p), recover=cfg.recover),
+                       simulated_time=cfg.lockstep)
     period = 1.0 / cfg.rate
     truth = node.telemetry.truth
     applied = node.telemetry.applied
