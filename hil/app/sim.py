@@ -85,7 +85,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     codec = default_codec()
     channel = f"hil-sim-{uuid.uuid4().hex[:12]}"
     clock = SimClock() if cfg.lockstep else RealClock(spin=cfg.spin)
-    bus = BusOptions.virtual(channel)
+    bus = BusOptions.simulated(channel, lockstep=cfg.lockstep)
     # in real time both sides use the bus's own receive stamps (a frame's age is then real)
     ctl_io = open_frame_io(bus, clock.now, backend_stamps=not cfg.lockstep)
     rig_io = open_frame_io(bus, clock.now, backend_stamps=not cfg.lockstep)

@@ -16,6 +16,7 @@ from typing import Any
 import can
 
 from hil.errors import BusError
+from hil.transport.inproc import INTERFACE as INPROC_INTERFACE
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,17 @@ class BusOptions:
     def virtual(cls, channel: str) -> BusOptions:
         """python-can's in-process ``virtual`` bus on ``channel``, config files ignored."""
         return cls(interface="virtual", channel=channel, ignore_config=True)
+
+    @classmethod
+    def in_process(cls, channel: str) -> BusOptions:
+        """The lean in-process bus (``hil-inproc``, :mod:`hil.transport.inproc`) on ``channel``, config ignored."""
+        return cls(interface=INPROC_INTERFACE, channel=channel, ignore_config=True)
+
+    @classmethod
+    def simulated(cls, channel: str, *, lockstep: bool) -> BusOptions:
+        """The bus rig and controller share in ``hil sim``: the lean in-process bus in lock-step (one thread,
+        no copies), python-can's ``virtual`` in real time (its thread behaviour is the one measured there)."""
+        return cls.in_process(channel) if lockstep else cls.virtual(channel)
 
     def describe(self) -> str:
         """``interface:channel`` for messages."""
@@ -119,6 +131,11 @@ def open_bus(options: BusOptions, *, can_filters: list[dict[str, int]] | None = 
         raise BusError("no --interface given (and --ignore-config forbids python-can's config files)")
     check_bus_kwargs(options.interface, options.kwargs)
     try:
+        if config.get("interface") == INPROC_INTERFACE and INPROC_INTERFACE not in can.VALID_INTERFACES:
+            # run from a source tree whose installed metadata predates the entry point: the same class
+            from hil.transport.inproc import InProcessBus
+
+            return InProcessBus(**{k: v for k, v in config.items() if k != "interface"})
         return can.Bus(ignore_config=options.ignore_config, **config)
     except (can.CanError, OSError, ValueError, ImportError, NotImplementedError, TypeError) as err:
         where = f"{config.get('interface', '<config>')}:{config.get('channel', '<config>')}"

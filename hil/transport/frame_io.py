@@ -37,6 +37,16 @@ def id_filters(ids: Iterable[int]) -> list[dict[str, int]]:
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(set(ids))]
 
 
+def copy_message(msg: can.Message) -> can.Message:
+    """An independent copy of ``msg`` (a new Message, a new bytearray), by a plain constructor call."""
+    return can.Message(
+        timestamp=msg.timestamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+        is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame, channel=msg.channel,
+        dlc=msg.dlc, data=bytearray(msg.data), is_fd=msg.is_fd, is_rx=msg.is_rx, bitrate_switch=msg.bitrate_switch,
+        error_state_indicator=msg.error_state_indicator,
+    )
+
+
 class _WireMessage(can.Message):
     """A ``can.Message`` whose deep copy is a plain constructor call.
 
@@ -48,12 +58,7 @@ class _WireMessage(can.Message):
     __slots__ = ()
 
     def __deepcopy__(self, memo: dict) -> can.Message:
-        return can.Message(
-            timestamp=self.timestamp, arbitration_id=self.arbitration_id, is_extended_id=self.is_extended_id,
-            is_remote_frame=self.is_remote_frame, is_error_frame=self.is_error_frame, channel=self.channel,
-            dlc=self.dlc, data=self.data, is_fd=self.is_fd, is_rx=self.is_rx, bitrate_switch=self.bitrate_switch,
-            error_state_indicator=self.error_state_indicator,
-        )
+        return copy_message(self)
 
 
 class FrameIO:
@@ -114,15 +119,17 @@ class FrameIO:
         self.stats["tx"] += 1
         self._sent_recently.append((arbitration_id, bytes(data)))
         self._sent_ids.add(arbitration_id)
-        if self.listener is not None:
-            msg.timestamp = self._time_source() if self._time_source is not None else msg.timestamp
-            msg.is_rx = False
-            self.listener.on_message_received(msg)
+        if self.listener is not None:  # a copy: the bus may have handed msg itself to a receiver (hil-inproc)
+            seen = copy_message(msg)
+            seen.timestamp = self._time_source() if self._time_source is not None else msg.timestamp
+            seen.is_rx = False
+            self.listener.on_message_received(seen)
         return True
 
     def send_message(self, msg: can.Message) -> bool:
-        """Send any python-can message as it is (error frames, remote frames: for fault injection)."""
-        return self._transmit(msg, "send")
+        """Send a copy of any python-can message (error frames, remote frames: for fault injection); the
+        caller may keep and resend ``msg`` (a bus such as hil-inproc hands the sent object to a receiver)."""
+        return self._transmit(copy_message(msg), "send")
 
     def recv(self, timeout: float = 0.0) -> can.Message | None:
         """The next received frame, or None after ``timeout`` [s] (0: poll).
