@@ -27,6 +27,7 @@ classical RK4 on i would be unstable: h R / L = 3.6 > 2.785) and it takes the ba
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -117,6 +118,45 @@ def mode_accelerations(c: Coefficients, fr: Friction, theta: float, theta_dot: f
     if pivot:
         return r2 / c.jp, 0.0
     return 0.0, 0.0
+
+
+Accel = Callable[[float, float, float, float, float, float, int, int], tuple[float, float]]
+
+
+def compile_accelerations(c: Coefficients, fr: Friction, drive: Drive, i_limit: float) -> Accel:
+    """``accel(theta, theta_dot, x_dot, current, voltage, disturbance, cart, pivot) -> (theta_dd, x_dd)``.
+
+    The same arithmetic, in the same order, as :func:`mode_accelerations` under the drive's force
+    (``Plant._force``), with every constant bound once: the integrator calls it four times a step.
+    """
+    a11, ml, jp, mgl, b = c
+    coulomb, pd, pc = fr.coulomb, fr.pivot_damping, fr.pivot_coulomb
+    kf, ke, R = motor_force(drive, 1.0), back_emf(drive, 1.0), drive.R
+    quasi_static, limited = drive.L == 0, i_limit > 0
+    sin, cos = math.sin, math.cos
+
+    def accel(th: float, w: float, v: float, i: float, voltage: float, disturbance: float, cart: int,
+              pivot: int) -> tuple[float, float]:
+        if quasi_static:
+            i = (voltage - ke * v) / R
+            if limited:
+                i = max(-i_limit, min(i_limit, i))
+        s = sin(th)
+        r1 = kf * i + disturbance - b * v + ml * w * w * s
+        r2 = mgl * s - pd * w
+        a12 = ml * cos(th)
+        r1 -= coulomb * cart
+        r2 -= pc * pivot
+        if cart and pivot:
+            det = a11 * jp - a12 * a12
+            return (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+        if cart:
+            return 0.0, r1 / a11
+        if pivot:
+            return r2 / jp, 0.0
+        return 0.0, 0.0
+
+    return accel
 
 
 def holding_loads(c: Coefficients, fr: Friction, theta: float, theta_dot: float, x_dot: float, force: float,
@@ -215,14 +255,15 @@ class Plant:
         self.ke = back_emf(self.drive, 1.0)  # V per (m/s)
         self.s = PlantState(theta=theta0, theta_dot=0.0, x=x0, x_dot=0.0)
         self._phi_cache: dict[float, tuple[float, ...]] = {}
+        self._accel = compile_accelerations(self.coef, self.fr, self.drive, self.i_limit)
 
     # -- stick/slip modes ---------------------------------------------------------------------------
     def _modes(self, y: Full, voltage: float, disturbance: float) -> tuple[int, int]:
         """(cart, pivot) modes at state y: 0 held at rest, else the direction of (impending) motion."""
         s = self.s
         th, w, _, v, i = y
-        cart = 0 if (s.at_stop or self.cart_dry) and v == 0.0 else (_sign(v) or 1)
-        pivot = 0 if self.pivot_dry and w == 0.0 else (_sign(w) or 1)
+        cart = 0 if (s.at_stop or self.cart_dry) and v == 0.0 else (-1 if v < 0 else 1)
+        pivot = 0 if self.pivot_dry and w == 0.0 else (-1 if w < 0 else 1)
         if cart and pivot:
             return cart, pivot
         for _ in range(3):  # releasing one may load the other beyond its breakaway
@@ -260,44 +301,50 @@ class Plant:
     # -- one step in a fixed mode -------------------------------------------------------------------
     def _step(self, y: Full, h: float, voltage: float, disturbance: float, modes: tuple[int, int]) -> Full:
         """One ETDRK4 step of length h [s] in fixed stick/slip modes (classical RK4 for the mechanics)."""
-        c, fr, d, lim = self.coef, self.fr, self.drive, self.i_limit
+        mech, lim, L = self._accel, self.i_limit, self.drive.L
         cart, pivot = modes
-
-        def mech(th: float, w: float, v: float, i: float) -> tuple[float, float]:
-            return mode_accelerations(c, fr, th, w, v, self._force(voltage, disturbance, v, i), cart, pivot)
-
         th, w, x, v, i = y
-        a1, b1 = mech(th, w, v, i)
-        th2, w2, v2 = th + 0.5 * h * w, w + 0.5 * h * a1, v + 0.5 * h * b1
-        if d.L > 0:
+        a1, b1 = mech(th, w, v, i, voltage, disturbance, cart, pivot)
+        hh2 = 0.5 * h
+        th2, w2, v2 = th + hh2 * w, w + hh2 * a1, v + hh2 * b1
+        if L > 0:
+            ke = self.ke
             e2, p1h, ez, c1, c23, c4 = self._phis(h)
-            hh = 0.5 * h * p1h
-            n1 = (voltage - self.ke * v) / d.L
-            i2 = clamp(e2 * i + hh * n1, lim)
+            hh = hh2 * p1h
+            n1 = (voltage - ke * v) / L
+            i2 = e2 * i + hh * n1
+            if lim > 0:
+                i2 = max(-lim, min(lim, i2))
         else:
             i2 = i
-        a2, b2 = mech(th2, w2, v2, i2)
-        th3, w3, v3 = th + 0.5 * h * w2, w + 0.5 * h * a2, v + 0.5 * h * b2
-        if d.L > 0:
-            n2 = (voltage - self.ke * v2) / d.L
-            i3 = clamp(e2 * i + hh * n2, lim)
+        a2, b2 = mech(th2, w2, v2, i2, voltage, disturbance, cart, pivot)
+        th3, w3, v3 = th + hh2 * w2, w + hh2 * a2, v + hh2 * b2
+        if L > 0:
+            n2 = (voltage - ke * v2) / L
+            i3 = e2 * i + hh * n2
+            if lim > 0:
+                i3 = max(-lim, min(lim, i3))
         else:
             i3 = i
-        a3, b3 = mech(th3, w3, v3, i3)
+        a3, b3 = mech(th3, w3, v3, i3, voltage, disturbance, cart, pivot)
         th4, w4, v4 = th + h * w3, w + h * a3, v + h * b3
-        if d.L > 0:
-            n3 = (voltage - self.ke * v3) / d.L
-            i4 = clamp(e2 * i2 + hh * (2.0 * n3 - n1), lim)
+        if L > 0:
+            n3 = (voltage - ke * v3) / L
+            i4 = e2 * i2 + hh * (2.0 * n3 - n1)
+            if lim > 0:
+                i4 = max(-lim, min(lim, i4))
         else:
             i4 = i
-        a4, b4 = mech(th4, w4, v4, i4)
+        a4, b4 = mech(th4, w4, v4, i4, voltage, disturbance, cart, pivot)
         k = h / 6.0
         v_new = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-        if d.L > 0:
-            n4 = (voltage - self.ke * v4) / d.L
-            i_new = clamp(ez * i + h * (c1 * n1 + c23 * (n2 + n3) + c4 * n4), lim)
+        if L > 0:
+            n4 = (voltage - ke * v4) / L
+            i_new = ez * i + h * (c1 * n1 + c23 * (n2 + n3) + c4 * n4)
         else:
-            i_new = clamp((voltage - self.ke * v_new) / d.R, lim)
+            i_new = (voltage - self.ke * v_new) / self.drive.R
+        if lim > 0:
+            i_new = max(-lim, min(lim, i_new))
         return (th + k * (w + 2.0 * w2 + 2.0 * w3 + w4), w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
                 x + k * (v + 2.0 * v2 + 2.0 * v3 + v4), v_new, i_new)
 
@@ -343,10 +390,14 @@ class Plant:
         y: Full = (s.theta, s.theta_dot, s.x, s.x_dot, s.current)
         left = h
         modes = (1, 1)
+        cart_dry, pivot_dry = self.cart_dry, self.pivot_dry
         for _ in range(MAX_EVENTS):
             modes = self._modes(y, voltage, disturbance)
             new = self._step(y, left, voltage, disturbance, modes)
-            watch = [(idx, d) for idx, d, dry in ((3, modes[0], self.cart_dry), (1, modes[1], self.pivot_dry))
+            if not (cart_dry or pivot_dry):  # no dry joint: no event to locate
+                y = new
+                break
+            watch = [(idx, d) for idx, d, dry in ((3, modes[0], cart_dry), (1, modes[1], pivot_dry))
                      if dry and d and d * new[idx] <= 0]
             if not watch:
                 y = new
@@ -370,6 +421,8 @@ class Plant:
 
     def _end_stops(self) -> None:
         s = self.s
+        if -self.x_stop < s.x < self.x_stop and not s.at_stop:  # the common case: free of both stops
+            return
         for side in (-1, 1):
             if s.x * side >= self.x_stop:
                 if s.x_dot * side > 0:  # an impact: the cart stops dead, the pendulum keeps its momentum

@@ -392,3 +392,27 @@ class FrozenEmfPlantL0(Plant):
         s.x, s.x_dot = x + k * (v + 2 * v2 + 2 * v3 + v4), v + k * (b1 + 2 * b2 + 2 * b3 + b4)
         s.current = quasi_static_current(d, voltage, s.x_dot)
         s.t += h
+
+
+# -- the compiled right-hand side ------------------------------------------------------------------------
+
+finite = st.floats(-50.0, 50.0, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(th=st.floats(-7.0, 7.0), w=finite, v=st.floats(-3.0, 3.0), i=st.floats(-5.0, 5.0),
+       voltage=st.floats(-24.0, 24.0), disturbance=st.floats(-5.0, 5.0), cart=st.sampled_from([-1, 0, 1]),
+       pivot=st.sampled_from([-1, 0, 1]), inductance=st.sampled_from([0.0, 180e-6]),
+       limit=st.sampled_from([0.0, 2.0]))
+def test_the_compiled_accelerations_are_the_equations_of_motion_bit_for_bit(th, w, v, i, voltage, disturbance, cart,
+                                                                              pivot, inductance, limit):
+    """The integrator's bound right-hand side and mode_accelerations under the drive's force agree exactly."""
+    from firmware_sim.plant import compile_accelerations, mode_accelerations
+
+    p = rig("cartpole.coulomb=0.4", "cartpole.stiction=0.6", "cartpole.pivot_damping=0.002",
+            "cartpole.pivot_coulomb=0.001", f"driver.current_limit={limit}", L=inductance)
+    pl = Plant(p)
+    force = pl._force(voltage, disturbance, v, i)
+    want = mode_accelerations(pl.coef, pl.fr, th, w, v, force, cart, pivot)
+    got = compile_accelerations(pl.coef, pl.fr, pl.drive, pl.i_limit)(th, w, v, i, voltage, disturbance, cart, pivot)
+    assert got == want
