@@ -162,3 +162,45 @@ def test_crc_bits_name_the_field_that_the_crc_check_reads():
                 codec.decode(arb, bytes(altered))
             assert codec.reseal(arb, bytes(altered)) == data
     assert codec.crc_bits(codec.frame_id("HeartbeatHil")) == range(0)
+
+
+# -- the generated fast path against cantools and the reference CRC ---------------------------------------
+
+OUR_IDS = sorted(codec.ids.values())
+
+
+def reference_crc(arb: int, data: bytes) -> int:
+    """CRC-8/SAE-J1850 over the two ID bytes and the payload with its CRC field zeroed (the DBC's comment)."""
+    bits = codec.crc_bits(arb)
+    word = int.from_bytes(data, "little") & ~(((1 << len(bits)) - 1) << bits.start)
+    return crc8_sae_j1850(arb.to_bytes(2, "big") + word.to_bytes(len(data), "little"))
+
+
+@given(st.one_of(encoder_samples, commands, statuses, heartbeats))
+def test_the_generated_encoder_seals_every_frame_with_the_reference_crc(rec):
+    arb, data = codec.encode(rec)
+    bits = codec.crc_bits(arb)
+    if bits:
+        assert (int.from_bytes(data, "little") >> bits.start) & 0xFF == reference_crc(arb, data)
+
+
+@given(st.sampled_from(OUR_IDS), st.binary(min_size=8, max_size=8))
+def test_the_generated_decoder_reads_every_signal_as_cantools_does(arb, payload):
+    """Any payload, resealed with the reference CRC: each field equals cantools' decode of that signal."""
+    msg = codec.db.get_message_by_frame_id(arb)
+    data = payload[: msg.length]
+    if codec.crc_bits(arb):
+        bits = codec.crc_bits(arb)
+        word = int.from_bytes(data, "little") & ~(0xFF << bits.start)
+        data = (word | reference_crc(arb, data) << bits.start).to_bytes(msg.length, "little")
+    ref = msg.decode(data, decode_choices=False, scaling=True)
+    try:
+        rec = codec.decode(arb, data)
+    except ProtocolError as err:  # only a heartbeat state outside the enum may be refused
+        assert err.reason == "bad_value" and ref["State"] not in set(NodeState)
+        return
+    for name, value in ref.items():
+        if name == "CRC":
+            continue
+        field = "".join("_" + ch.lower() if ch.isupper() else ch for ch in name).lstrip("_")
+        assert getattr(rec, field) == value, name  # bit for bit: the same float

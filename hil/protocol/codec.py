@@ -10,6 +10,7 @@ comment defines. ``encode`` refuses out-of-range values, never wraps them; ``dec
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import astuple, dataclass, fields
 from importlib import resources
 
@@ -147,8 +148,9 @@ class _MessageCodec:
     """One DBC message compiled to shifts and masks: its record type, signal layout and CRC field.
 
     cantools parses the DBC; the layout (start bit, length, sign, scale, offset, range of every signal)
-    is read from its parse. Encoding is then a handful of integer operations per signal, several times
-    faster than ``Message.encode``; the tests check it byte for byte against cantools.
+    is read from its parse and compiled at load time into one straight-line Python function per
+    direction (:meth:`source`): a handful of integer operations per signal with the constants inlined,
+    several times faster than ``Message.encode``; the tests check it bit for bit against cantools.
     """
 
     def __init__(self, message: cantools.database.Message, record: type, fixed: dict[str, object]) -> None:
@@ -178,46 +180,69 @@ class _MessageCodec:
         self.decoders = [(f.start, f.mask, f.length if f.signed else 0, attr in self.bool_fields,
                           None if f.integer else (f.scale, f.offset)) for attr, f in self.layout]
         self.crc_clear = ~(self.crc.mask << self.crc.start) if self.crc else -1
+        # encode(rec) -> bytes, decode(data) -> record: generated from the layout above (see source())
+        self.encode, self.decode = self._compile()
 
     def crc_of(self, word: int) -> int:
         """CRC-8 over the ID bytes and the payload ``word`` with its CRC field cleared."""
         return crc8_sae_j1850((word & self.crc_clear).to_bytes(self.length, "little"), register=self.crc_register)
 
-    def encode(self, rec: Record) -> bytes:
-        word = 0
-        for attr, f in self.layout:
-            val = getattr(rec, attr)
-            # the range check also refuses NaN and non-numbers; nothing is wrapped silently
-            if not (isinstance(val, (int, float)) and f.minimum <= val <= f.maximum):
-                raise ProtocolError(f"{self.name}.{f.name}: {val!r} is outside [{f.minimum:g}, {f.maximum:g}]",
-                                    "bad_value")
-            raw = int(val) if f.integer else round((val - f.offset) / f.scale)
-            word |= (raw & f.mask) << f.start
-        if self.crc is not None:
-            word |= self.crc_of(word) << self.crc.start
-        return word.to_bytes(self.length, "little")
+    def source(self) -> str:
+        """Python source of this message's ``encode(rec) -> bytes`` and ``decode(data) -> record``.
 
-    def decode(self, data: bytes) -> Record:
-        if len(data) != self.length:
-            raise ProtocolError(f"{self.name} (0x{self.frame_id:03X}): length {len(data)}, expected {self.length}",
-                                "bad_length")
-        word = int.from_bytes(data, "little")
-        if self.crc is not None and (word >> self.crc.start) & self.crc.mask != self.crc_of(word):
-            raise ProtocolError(f"{self.name} (0x{self.frame_id:03X}): CRC mismatch", "bad_crc")
-        args: list[object] = []
-        for start, mask, signed_bits, is_bool, scaling in self.decoders:
-            raw = (word >> start) & mask
-            if signed_bits and raw >> (signed_bits - 1):
-                raw -= 1 << signed_bits
-            if is_bool:
-                args.append(bool(raw))
-            elif scaling is None:
-                args.append(raw)
+        Generated from the layout: every start bit, mask, scale, offset and limit is a literal, the CRC
+        is the table walk unrolled over the payload bytes. Nothing in it is written by hand per message.
+        """
+        enc = ["def encode(rec):"]
+        parts = []
+        for n, (attr, f) in enumerate(self.layout):
+            lo, hi = repr(f.minimum), repr(f.maximum)
+            enc += [f"    v{n} = rec.{attr}",
+                    f"    if not (isinstance(v{n}, (int, float)) and {lo} <= v{n} <= {hi}):",
+                    f"        raise ProtocolError({self.name + '.' + f.name + ': '!r} + repr(v{n})"
+                    f" + {f' is outside [{f.minimum:g}, {f.maximum:g}]'!r}, 'bad_value')"]
+            raw = f"int(v{n})" if f.integer else f"round((v{n} - {f.offset!r}) / {f.scale!r})"
+            parts.append(f"(({raw} & {f.mask:#x}) << {f.start})")
+        enc.append(f"    word = {' | '.join(parts) or '0'}")
+        if self.crc is not None:
+            enc.append(f"    word |= crc(word) << {self.crc.start}")
+        enc.append(f"    return word.to_bytes({self.length}, 'little')")
+
+        dec = ["def decode(data):",
+               f"    if len(data) != {self.length}:",
+               f"        raise ProtocolError({self.name + f' (0x{self.frame_id:03X}): length '!r} + str(len(data))"
+               f" + {f', expected {self.length}'!r}, 'bad_length')",
+               "    word = int.from_bytes(data, 'little')"]
+        if self.crc is not None:
+            dec += [f"    if (word >> {self.crc.start}) & {self.crc.mask:#x} != crc(word):",
+                    f"        raise ProtocolError({f'{self.name} (0x{self.frame_id:03X}): CRC mismatch'!r}, 'bad_crc')"]
+        args: list[str] = []
+        for n, (attr, f) in enumerate(self.layout):
+            dec.append(f"    r{n} = (word >> {f.start}) & {f.mask:#x}")
+            if f.signed:
+                dec += [f"    if r{n} >> {f.length - 1}:", f"        r{n} -= {1 << f.length:#x}"]
+            if attr in self.bool_fields:
+                args.append(f"bool(r{n})")
+            elif f.integer:
+                args.append(f"r{n}")
             else:
-                args.append(raw * scaling[0] + scaling[1])
+                args.append(f"r{n} * {f.scale!r} + {f.offset!r}")
         for index, value in self.fixed_args:
-            args.insert(index, value)
-        return self.record(*args)
+            args.insert(index, repr(value))
+        dec.append(f"    return record({', '.join(args)})")
+
+        crc = []
+        if self.crc is not None:
+            crc = ["def crc(word):", f"    d = (word & {self.crc_clear & ((1 << 8 * self.length) - 1):#x})"
+                   f".to_bytes({self.length}, 'little')", f"    r = {self.crc_register}"]
+            crc += [f"    r = table[r ^ d[{k}]]" for k in range(self.length)]
+            crc.append("    return r ^ 0xFF")
+        return "\n".join(crc + enc + dec) + "\n"
+
+    def _compile(self) -> tuple[Callable[[Record], bytes], Callable[[bytes | bytearray], Record]]:
+        namespace: dict[str, object] = {"ProtocolError": ProtocolError, "record": self.record, "table": _CRC_TABLE}
+        exec(compile(self.source(), f"<codec {self.name}>", "exec"), namespace)
+        return namespace["encode"], namespace["decode"]  # type: ignore[return-value]
 
 
 class Codec:
@@ -317,7 +342,7 @@ class Codec:
         mc = self._by_id.get(arbitration_id)
         if mc is None:
             raise ProtocolError(f"unknown arbitration ID 0x{arbitration_id:X}", "unknown_id")
-        rec = mc.decode(bytes(data))
+        rec = mc.decode(data)
         if isinstance(rec, Heartbeat):
             try:
                 rec = Heartbeat(rec.node, NodeState(rec.state), rec.counter)
