@@ -159,6 +159,103 @@ def compile_accelerations(c: Coefficients, fr: Friction, drive: Drive, i_limit: 
     return accel
 
 
+Step = Callable[[Full, float, float, float], Full]
+
+
+def compile_free_step(c: Coefficients, fr: Friction, drive: Drive, i_limit: float,
+                      phis: Callable[[float], tuple[float, ...]]) -> Step:
+    """``step(y, h, voltage, disturbance) -> y_new``: :meth:`Plant._step` for a plant without dry friction
+    while both joints move (modes (+-1, +-1)), the accelerations written out in each stage.
+
+    The same arithmetic in the same order as ``_step`` with :func:`compile_accelerations` (the dry
+    terms are zero here); it spares the four calls a step, the largest cost left in the integrator.
+    ``phis(h)`` gives the electrical pole's exponential and phi factors (``Plant._phis``).
+    """
+    a11, ml, jp, mgl, b = c
+    pd = fr.pivot_damping
+    kf, ke, R, L = motor_force(drive, 1.0), back_emf(drive, 1.0), drive.R, drive.L
+    lim = i_limit
+    sin, cos = math.sin, math.cos
+
+    def step(y: Full, h: float, voltage: float, disturbance: float) -> Full:
+        th, w, x, v, i = y
+        hh2 = 0.5 * h
+        if L > 0:
+            e2, p1h, ez, c1, c23, c4 = phis(h)
+            hh = hh2 * p1h
+        # stage 1
+        if L == 0:
+            i = (voltage - ke * v) / R
+            if lim > 0:
+                i = max(-lim, min(lim, i))
+        sn = sin(th)
+        r1 = kf * i + disturbance - b * v + ml * w * w * sn
+        r2 = mgl * sn - pd * w
+        a12 = ml * cos(th)
+        det = a11 * jp - a12 * a12
+        a1, b1 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+        th2, w2, v2 = th + hh2 * w, w + hh2 * a1, v + hh2 * b1
+        # stage 2
+        if L > 0:
+            n1 = (voltage - ke * v) / L
+            i2 = e2 * i + hh * n1
+            if lim > 0:
+                i2 = max(-lim, min(lim, i2))
+        else:
+            i2 = (voltage - ke * v2) / R
+            if lim > 0:
+                i2 = max(-lim, min(lim, i2))
+        sn = sin(th2)
+        r1 = kf * i2 + disturbance - b * v2 + ml * w2 * w2 * sn
+        r2 = mgl * sn - pd * w2
+        a12 = ml * cos(th2)
+        det = a11 * jp - a12 * a12
+        a2, b2 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+        th3, w3, v3 = th + hh2 * w2, w + hh2 * a2, v + hh2 * b2
+        # stage 3
+        if L > 0:
+            n2 = (voltage - ke * v2) / L
+            i3 = e2 * i + hh * n2
+        else:
+            i3 = (voltage - ke * v3) / R
+        if lim > 0:
+            i3 = max(-lim, min(lim, i3))
+        sn = sin(th3)
+        r1 = kf * i3 + disturbance - b * v3 + ml * w3 * w3 * sn
+        r2 = mgl * sn - pd * w3
+        a12 = ml * cos(th3)
+        det = a11 * jp - a12 * a12
+        a3, b3 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+        th4, w4, v4 = th + h * w3, w + h * a3, v + h * b3
+        # stage 4
+        if L > 0:
+            n3 = (voltage - ke * v3) / L
+            i4 = e2 * i2 + hh * (2.0 * n3 - n1)
+        else:
+            i4 = (voltage - ke * v4) / R
+        if lim > 0:
+            i4 = max(-lim, min(lim, i4))
+        sn = sin(th4)
+        r1 = kf * i4 + disturbance - b * v4 + ml * w4 * w4 * sn
+        r2 = mgl * sn - pd * w4
+        a12 = ml * cos(th4)
+        det = a11 * jp - a12 * a12
+        a4, b4 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+        k = h / 6.0
+        v_new = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+        if L > 0:
+            n4 = (voltage - ke * v4) / L
+            i_new = ez * i + h * (c1 * n1 + c23 * (n2 + n3) + c4 * n4)
+        else:
+            i_new = (voltage - ke * v_new) / R
+        if lim > 0:
+            i_new = max(-lim, min(lim, i_new))
+        return (th + k * (w + 2.0 * w2 + 2.0 * w3 + w4), w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
+                x + k * (v + 2.0 * v2 + 2.0 * v3 + v4), v_new, i_new)
+
+    return step
+
+
 def holding_loads(c: Coefficients, fr: Friction, theta: float, theta_dot: float, x_dot: float, force: float,
                   cart: int, pivot: int) -> tuple[float, float]:
     """(F_hold [N], T_hold [N m]): what friction must supply to keep a held cart / pivot at rest.
@@ -256,6 +353,7 @@ class Plant:
         self.s = PlantState(theta=theta0, theta_dot=0.0, x=x0, x_dot=0.0)
         self._phi_cache: dict[float, tuple[float, ...]] = {}
         self._accel = compile_accelerations(self.coef, self.fr, self.drive, self.i_limit)
+        self._free_step = compile_free_step(self.coef, self.fr, self.drive, self.i_limit, self._phis)
 
     # -- stick/slip modes ---------------------------------------------------------------------------
     def _modes(self, y: Full, voltage: float, disturbance: float) -> tuple[int, int]:
@@ -383,34 +481,37 @@ class Plant:
                 break
         return hi
 
-    # -- the substep --------------------------------------------------------------------------------
-    def _substep(self, h: float, voltage: float, disturbance: float) -> None:
-        """Integrate h [s]: steps in fixed stick/slip modes, split at every velocity zero crossing of a dry joint."""
-        s = self.s
-        y: Full = (s.theta, s.theta_dot, s.x, s.x_dot, s.current)
+    def _through_events(self, y: Full, h: float, voltage: float,
+                        disturbance: float) -> tuple[Full, tuple[int, int]]:
+        """(state after h [s], the last stick/slip modes): steps split at each velocity zero of a dry joint."""
         left = h
         modes = (1, 1)
         cart_dry, pivot_dry = self.cart_dry, self.pivot_dry
         for _ in range(MAX_EVENTS):
             modes = self._modes(y, voltage, disturbance)
             new = self._step(y, left, voltage, disturbance, modes)
-            if not (cart_dry or pivot_dry):  # no dry joint: no event to locate
-                y = new
-                break
             watch = [(idx, d) for idx, d, dry in ((3, modes[0], cart_dry), (1, modes[1], pivot_dry))
                      if dry and d and d * new[idx] <= 0]
             if not watch:
-                y = new
-                break
+                return new, modes
             t_cross, idx = min((self._crossing(y, left, voltage, disturbance, modes, i, d), i) for i, d in watch)
             y = self._step(y, t_cross, voltage, disturbance, modes)
             y = (*y[:idx], 0.0, *y[idx + 1:])  # type: ignore[assignment]
             left -= t_cross
             if left <= 1e-15:
-                modes = self._modes(y, voltage, disturbance)
-                break
-        else:  # too many mode changes in one substep (a numerical pathology): finish it in the last mode
-            y = self._step(y, left, voltage, disturbance, modes)
+                return y, self._modes(y, voltage, disturbance)
+        # too many mode changes in one substep (a numerical pathology): finish it in the last mode
+        return self._step(y, left, voltage, disturbance, modes), modes
+
+    # -- the substep --------------------------------------------------------------------------------
+    def _substep(self, h: float, voltage: float, disturbance: float) -> None:
+        """Integrate h [s]: steps in fixed stick/slip modes, split at every velocity zero crossing of a dry joint."""
+        s = self.s
+        y: Full = (s.theta, s.theta_dot, s.x, s.x_dot, s.current)
+        if self.cart_dry or self.pivot_dry or s.at_stop:
+            y, modes = self._through_events(y, h, voltage, disturbance)
+        else:  # no joint can be held: no event to locate, both move (modes nonzero)
+            y, modes = self._free_step(y, h, voltage, disturbance), (1, 1)
         th, w, x, v, i = y
         wanted = i if self.drive.L > 0 else (voltage - self.ke * v) / self.drive.R
         s.current_limited = self.i_limit > 0 and abs(wanted) >= self.i_limit

@@ -416,3 +416,17 @@ def test_the_compiled_accelerations_are_the_equations_of_motion_bit_for_bit(th, 
     want = mode_accelerations(pl.coef, pl.fr, th, w, v, force, cart, pivot)
     got = compile_accelerations(pl.coef, pl.fr, pl.drive, pl.i_limit)(th, w, v, i, voltage, disturbance, cart, pivot)
     assert got == want
+
+
+@settings(max_examples=300, deadline=None)
+@given(th=st.floats(-7.0, 7.0), w=finite, x=st.floats(-0.3, 0.3), v=st.floats(-3.0, 3.0), i=st.floats(-5.0, 5.0),
+       voltage=st.floats(-24.0, 24.0), disturbance=st.floats(-5.0, 5.0), h=st.floats(1e-6, 2e-3),
+       inductance=st.sampled_from([0.0, 180e-6]), limit=st.sampled_from([0.0, 2.0]))
+def test_the_written_out_step_without_dry_friction_is_the_general_step(th, w, x, v, i, voltage, disturbance, h,
+                                                                        inductance, limit):
+    """The step the integrator takes when no joint can stick equals the general step with both joints sliding."""
+    p = rig("cartpole.pivot_damping=0.002", f"driver.current_limit={limit}", L=inductance)
+    pl = Plant(p)
+    y = (th, w, x, v, i)
+    modes = (-1 if v < 0 else 1, -1 if w < 0 else 1)
+    assert pl._free_step(y, h, voltage, disturbance) == pl._step(y, h, voltage, disturbance, modes)  # bit for bit
