@@ -11,6 +11,9 @@ from hil.protocol import default_codec
 COUNT_BITS = default_codec().signal_bits("EncoderSample", "CartCount")
 
 
+_HALF, _FULL = 1 << (COUNT_BITS - 1), 1 << COUNT_BITS
+
+
 def wrap_signed(value: int, bits: int = COUNT_BITS) -> int:
     """``value`` wrapped into the signed range of ``bits`` bits, as a hardware counter does."""
     half = 1 << (bits - 1)
@@ -20,8 +23,10 @@ def wrap_signed(value: int, bits: int = COUNT_BITS) -> int:
 def to_counts(enc: Encoders, x: float, theta: float) -> tuple[int, int]:
     """(cart counts, pendulum counts) an ideal incremental encoder reads at x [m], theta [rad].
 
-    The inverse of the calibration x = sign * counts * res + offset, floored to whole counts.
+    The inverse of the calibration x = sign * counts * res + offset, floored to whole counts and wrapped
+    as :func:`wrap_signed` does at the DBC's count width (written out: this runs every sample).
     """
-    cart = math.floor((x - enc.cart_offset_m) / (enc.cart_sign * enc.cart_m_per_count))
-    pend = math.floor((theta - enc.pend_offset_rad) / (enc.pend_sign * enc.pend_rad_per_count))
-    return wrap_signed(cart), wrap_signed(pend)
+    floor = math.floor
+    cart = floor((x - enc.cart_offset_m) / (enc.cart_sign * enc.cart_m_per_count))
+    pend = floor((theta - enc.pend_offset_rad) / (enc.pend_sign * enc.pend_rad_per_count))
+    return ((cart + _HALF) % _FULL) - _HALF, ((pend + _HALF) % _FULL) - _HALF

@@ -352,6 +352,7 @@ class Plant:
         self.ke = back_emf(self.drive, 1.0)  # V per (m/s)
         self.s = PlantState(theta=theta0, theta_dot=0.0, x=x0, x_dot=0.0)
         self._phi_cache: dict[float, tuple[float, ...]] = {}
+        self._phi_h, self._phi_last = math.nan, ()  # the last h asked for and its factors
         self._accel = compile_accelerations(self.coef, self.fr, self.drive, self.i_limit)
         self._free_step = compile_free_step(self.coef, self.fr, self.drive, self.i_limit, self._phis)
 
@@ -385,6 +386,8 @@ class Plant:
 
     def _phis(self, h: float) -> tuple[float, ...]:
         """exp and phi functions of the electrical pole for a step h, cached (h repeats)."""
+        if h == self._phi_h:  # the substep of the last call: the common case
+            return self._phi_last
         got = self._phi_cache.get(h)
         if got is None:
             z = -h * self.drive.R / self.drive.L
@@ -394,6 +397,7 @@ class Plant:
             if len(self._phi_cache) > 64:
                 self._phi_cache.clear()
             self._phi_cache[h] = got
+        self._phi_h, self._phi_last = h, got
         return got
 
     # -- one step in a fixed mode -------------------------------------------------------------------

@@ -430,3 +430,13 @@ def test_the_written_out_step_without_dry_friction_is_the_general_step(th, w, x,
     y = (th, w, x, v, i)
     modes = (-1 if v < 0 else 1, -1 if w < 0 else 1)
     assert pl._free_step(y, h, voltage, disturbance) == pl._step(y, h, voltage, disturbance, modes)  # bit for bit
+
+
+@given(x=st.floats(-1e3, 1e3), theta=st.floats(-1e5, 1e5))
+def test_the_encoder_counts_are_the_floored_calibration_wrapped_at_the_dbc_width(x, theta):
+    from firmware_sim.encoder import to_counts, wrap_signed
+
+    enc = rig().encoders
+    cart = wrap_signed(math.floor((x - enc.cart_offset_m) / (enc.cart_sign * enc.cart_m_per_count)))
+    pend = wrap_signed(math.floor((theta - enc.pend_offset_rad) / (enc.pend_sign * enc.pend_rad_per_count)))
+    assert to_counts(enc, x, theta) == (cart, pend)
