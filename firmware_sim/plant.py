@@ -169,7 +169,8 @@ def compile_free_step(c: Coefficients, fr: Friction, drive: Drive, i_limit: floa
 
     The same arithmetic in the same order as ``_step`` with :func:`compile_accelerations` (the dry
     terms are zero here); it spares the four calls a step, the largest cost left in the integrator.
-    ``phis(h)`` gives the electrical pole's exponential and phi factors (``Plant._phis``).
+    ``phis(h)`` gives the electrical pole's exponential and phi factors (``Plant._phis``). The current
+    limit is applied by comparisons that give what :func:`clamp` gives (NaN becomes the limit, as there).
     """
     a11, ml, jp, mgl, b = c
     pd = fr.pivot_damping
@@ -187,7 +188,10 @@ def compile_free_step(c: Coefficients, fr: Friction, drive: Drive, i_limit: floa
         if L == 0:
             i = (voltage - ke * v) / R
             if lim > 0:
-                i = max(-lim, min(lim, i))
+                if not i <= lim:
+                    i = lim
+                elif i < -lim:
+                    i = -lim
         sn = sin(th)
         r1 = kf * i + disturbance - b * v + ml * w * w * sn
         r2 = mgl * sn - pd * w
@@ -200,11 +204,17 @@ def compile_free_step(c: Coefficients, fr: Friction, drive: Drive, i_limit: floa
             n1 = (voltage - ke * v) / L
             i2 = e2 * i + hh * n1
             if lim > 0:
-                i2 = max(-lim, min(lim, i2))
+                if not i2 <= lim:
+                    i2 = lim
+                elif i2 < -lim:
+                    i2 = -lim
         else:
             i2 = (voltage - ke * v2) / R
             if lim > 0:
-                i2 = max(-lim, min(lim, i2))
+                if not i2 <= lim:
+                    i2 = lim
+                elif i2 < -lim:
+                    i2 = -lim
         sn = sin(th2)
         r1 = kf * i2 + disturbance - b * v2 + ml * w2 * w2 * sn
         r2 = mgl * sn - pd * w2
@@ -219,7 +229,10 @@ def compile_free_step(c: Coefficients, fr: Friction, drive: Drive, i_limit: floa
         else:
             i3 = (voltage - ke * v3) / R
         if lim > 0:
-            i3 = max(-lim, min(lim, i3))
+            if not i3 <= lim:
+                i3 = lim
+            elif i3 < -lim:
+                i3 = -lim
         sn = sin(th3)
         r1 = kf * i3 + disturbance - b * v3 + ml * w3 * w3 * sn
         r2 = mgl * sn - pd * w3
@@ -234,7 +247,10 @@ def compile_free_step(c: Coefficients, fr: Friction, drive: Drive, i_limit: floa
         else:
             i4 = (voltage - ke * v4) / R
         if lim > 0:
-            i4 = max(-lim, min(lim, i4))
+            if not i4 <= lim:
+                i4 = lim
+            elif i4 < -lim:
+                i4 = -lim
         sn = sin(th4)
         r1 = kf * i4 + disturbance - b * v4 + ml * w4 * w4 * sn
         r2 = mgl * sn - pd * w4
@@ -249,7 +265,10 @@ def compile_free_step(c: Coefficients, fr: Friction, drive: Drive, i_limit: floa
         else:
             i_new = (voltage - ke * v_new) / R
         if lim > 0:
-            i_new = max(-lim, min(lim, i_new))
+            if not i_new <= lim:
+                i_new = lim
+            elif i_new < -lim:
+                i_new = -lim
         return (th + k * (w + 2.0 * w2 + 2.0 * w3 + w4), w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
                 x + k * (v + 2.0 * v2 + 2.0 * v3 + v4), v_new, i_new)
 
