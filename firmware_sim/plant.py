@@ -367,6 +367,7 @@ class Plant:
         self.fr = friction(self.cp)
         self.cart_dry = self.fr.breakaway > 0
         self.pivot_dry = self.fr.pivot_coulomb > 0
+        self._dry = self.cart_dry or self.pivot_dry  # a joint can stick: substeps locate stick/slip events
         self.kf = motor_force(self.drive, 1.0)  # N per A
         self.ke = back_emf(self.drive, 1.0)  # V per (m/s)
         self.s = PlantState(theta=theta0, theta_dot=0.0, x=x0, x_dot=0.0)
@@ -531,22 +532,23 @@ class Plant:
         """Integrate h [s]: steps in fixed stick/slip modes, split at every velocity zero crossing of a dry joint."""
         s = self.s
         y: Full = (s.theta, s.theta_dot, s.x, s.x_dot, s.current)
-        if self.cart_dry or self.pivot_dry or s.at_stop:
+        if self._dry or s.at_stop:
             y, modes = self._through_events(y, h, voltage, disturbance)
-        else:  # no joint can be held: no event to locate, both move (modes nonzero)
-            y, modes = self._free_step(y, h, voltage, disturbance), (1, 1)
-        th, w, x, v, i = y
+            th, w, x, v, i = y
+            s.stuck, s.pivot_stuck = modes[0] == 0 and v == 0.0, modes[1] == 0 and w == 0.0
+        else:  # no joint can be held: no event to locate, both move
+            th, w, x, v, i = self._free_step(y, h, voltage, disturbance)
+            s.stuck = s.pivot_stuck = False
         wanted = i if self.drive.L > 0 else (voltage - self.ke * v) / self.drive.R
         s.current_limited = self.i_limit > 0 and abs(wanted) >= self.i_limit
         s.theta, s.theta_dot, s.x, s.x_dot, s.current = th, w, x, v, i
-        s.stuck, s.pivot_stuck = modes[0] == 0 and v == 0.0, modes[1] == 0 and w == 0.0
         s.t += h
-        self._end_stops()
+        if s.at_stop or not -self.x_stop < x < self.x_stop:
+            self._end_stops()
 
     def _end_stops(self) -> None:
+        """An impact or resting contact at an end stop (called when at a stop or beyond one)."""
         s = self.s
-        if -self.x_stop < s.x < self.x_stop and not s.at_stop:  # the common case: free of both stops
-            return
         for side in (-1, 1):
             if s.x * side >= self.x_stop:
                 if s.x_dot * side > 0:  # an impact: the cart stops dead, the pendulum keeps its momentum
