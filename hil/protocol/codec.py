@@ -264,6 +264,8 @@ class Codec:
             mc = _MessageCodec(self.db.get_message_by_name(name), record, fixed)
             self._by_name[name] = mc
             self._by_id[mc.frame_id] = mc
+        # record type -> its message, for the types that have exactly one (not Heartbeat)
+        self._by_type = {mc.record: mc for mc in self._by_name.values() if not mc.fixed}
 
     def frame_id(self, message_name: str) -> int:
         """The arbitration ID of a DBC message by name."""
@@ -302,7 +304,7 @@ class Codec:
 
     def encode(self, rec: Record) -> tuple[int, bytes]:
         """(arbitration ID, payload) of a record; :class:`ProtocolError` for out-of-range values."""
-        mc = self._codec_for(rec)
+        mc = self._by_type.get(type(rec)) or self._codec_for(rec)  # a heartbeat's message depends on its node
         return mc.frame_id, mc.encode(rec)
 
     def crc_bits(self, arbitration_id: int) -> range:
@@ -343,7 +345,7 @@ class Codec:
         if mc is None:
             raise ProtocolError(f"unknown arbitration ID 0x{arbitration_id:X}", "unknown_id")
         rec = mc.decode(data)
-        if isinstance(rec, Heartbeat):
+        if mc.record is Heartbeat:  # its state as the enum
             try:
                 rec = Heartbeat(rec.node, NodeState(rec.state), rec.counter)
             except ValueError:
