@@ -143,6 +143,7 @@ class Limits:
     x_max: float = 0.30
     catch_angle: float = 0.3
     stale_time: float = 0.02
+    hold_force: float = 2.0  # [N] the most a resting cart's dry friction is trusted to hold (stuck-encoder watch)
 
 
 @dataclass(frozen=True)
@@ -153,6 +154,7 @@ class Control:
     r: float = 0.1
     rate: float = 1000.0
     input: str = "voltage"
+    friction: str = "observer"  # friction compensation: observer, feedforward or none (docs/friction.md)
 
 
 @dataclass(frozen=True)
@@ -165,6 +167,7 @@ class Estimator:
 
     force_noise: float = 0.5
     meas_noise_scale: float = 1.0
+    disturbance_drift: float = 0.02  # [N] per sample: the random walk of the observer's force on the cart
 
 
 @dataclass(frozen=True)
@@ -193,6 +196,7 @@ SECTIONS: dict[str, type] = {
     "estimator": Estimator,
 }
 INPUT_KINDS = ("force", "acceleration", "voltage")
+FRICTION_MODES = ("observer", "feedforward", "none")
 
 
 def _seed_001() -> RigParams:
@@ -275,9 +279,11 @@ def validate(p: RigParams) -> RigParams:
         "encoders.pend_rad_per_count": p.encoders.pend_rad_per_count, "encoders.rate": p.encoders.rate,
         "track.length": p.track.length, "limits.theta_max": p.limits.theta_max,
         "limits.x_max": p.limits.x_max, "limits.catch_angle": p.limits.catch_angle,
-        "limits.stale_time": p.limits.stale_time, "control.r": p.control.r, "control.rate": p.control.rate,
+        "limits.stale_time": p.limits.stale_time,
+        "limits.hold_force": p.limits.hold_force, "control.r": p.control.r, "control.rate": p.control.rate,
         "estimator.force_noise": p.estimator.force_noise,
         "estimator.meas_noise_scale": p.estimator.meas_noise_scale,
+        "estimator.disturbance_drift": p.estimator.disturbance_drift,
     }
     for key, value in positive.items():
         if not value > 0:
@@ -301,6 +307,8 @@ def validate(p: RigParams) -> RigParams:
         raise ParamsError(f"control.q must be >= 0 element-wise, got {p.control.q!r}")
     if p.control.input not in INPUT_KINDS:
         raise ParamsError(f"control.input must be one of {', '.join(INPUT_KINDS)}, got {p.control.input!r}")
+    if p.control.friction not in FRICTION_MODES:
+        raise ParamsError(f"control.friction must be one of {', '.join(FRICTION_MODES)}, got {p.control.friction!r}")
     if p.limits.x_max >= p.track.length / 2:
         raise ParamsError(f"limits.x_max ({p.limits.x_max} m) must be inside the end stops (+-{p.track.length / 2} m)")
     if p.limits.catch_angle > p.limits.theta_max:

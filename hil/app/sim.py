@@ -233,6 +233,7 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
             err = tel[f"{name}_est"][bal] - tel[f"{name}_true"][bal]
             est_err[name] = float(np.sqrt(np.mean(err**2)))
     settle = settle_time(t, theta)
+    late = t >= t[-1] / 2 if t.size else np.zeros(0, dtype=bool)  # the second half: the cart has settled too
     t0 = tel["t"][0] if tel["t"].size else 0.0
     ctl = controller_outcome(node.ctl, t0)
     return {
@@ -241,6 +242,8 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
         "reason": ctl["reason"],
         "settle_time_s": settle,
         "max_abs_theta_rad": float(np.max(np.abs(theta))) if theta.size else math.nan,
+        "second_half": {"max_abs_theta_rad": float(np.max(np.abs(theta[late]))) if late.any() else None,
+                        "cart_peak_to_peak_m": float(np.ptp(x[late])) if late.any() else None},
         "max_abs_x_m": float(np.max(np.abs(x))) if x.size else math.nan,
         "final_theta_rad": final_theta,
         "final_x_m": float(x[-1]) if x.size else math.nan,

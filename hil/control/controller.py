@@ -5,7 +5,7 @@ what it must write. States:
 
     IDLE       bus up, no encoder data yet: 0 V, disabled
     ARMED      data fresh, waiting for |theta| < catch angle and |x| < x_max for catch_dwell: 0 V, disabled
-    BALANCING  u = -K x_hat, clamped to the driver limit, enabled
+    BALANCING  u = -K x_hat plus the friction compensation, clamped to the driver limit, enabled
     STOPPED    asked to stop (end of run, SIGINT/SIGTERM): 0 V, disabled
     FAULT      a limit, stale data, a driver fault, bus errors or a foreign command: 0 V, disabled
 
@@ -65,6 +65,9 @@ class Supervision:
     stuck_window: float = 0.1
     innovation_gate: float = 10.0  # innovation standard deviations
     max_gated_in_row: int = 3
+    hold_force: float = math.inf  # [N] a cart pushed harder than this that shows no count: stuck encoder
+    force_per_volt: float = 0.0  # [N/V] the drive's force on a resting cart per volt
+    frictionless: bool = True  # the design's rig has no dry friction: a standstill is a frozen reading
 
     @classmethod
     def from_params(cls, p: RigParams) -> Supervision:
@@ -72,14 +75,17 @@ class Supervision:
 
         The plausible rates are twice the physical bounds: the pendulum's speed after falling from
         upright to hanging (energy 2 m g l into J + m l^2) and the cart's no-load speed at the voltage
-        limit (drive force balanced by friction and back-EMF). The margins are three counts.
+        limit (drive force balanced by friction and back-EMF). The margins are three counts. The hold
+        force is ``limits.hold_force``, or 1.5 times the design's own breakaway force when that is more.
         """
         lim, cp, d, enc = p.limits, p.cartpole, p.drive, p.encoders
         omega_max = math.sqrt(4.0 * cp.m * cp.g * cp.l / (cp.J + cp.m * cp.l**2))
         v_max = p.driver.v_limit * d.force_per_volt / (cp.b + d.back_emf_damping)
         return cls(theta_max=lim.theta_max, x_max=lim.x_max, catch_angle=lim.catch_angle,
                    stale_time=lim.stale_time, v_limit=p.driver.v_limit, max_theta_rate=2.0 * omega_max,
-                   max_x_rate=2.0 * v_max, theta_margin=3 * enc.pend_rad_per_count, x_margin=3 * enc.cart_m_per_count)
+                   max_x_rate=2.0 * v_max, theta_margin=3 * enc.pend_rad_per_count, x_margin=3 * enc.cart_m_per_count,
+                   hold_force=max(lim.hold_force, 1.5 * cp.breakaway), force_per_volt=d.force_per_volt,
+                   frictionless=cp.breakaway == 0 and cp.pivot_coulomb == 0)
 
 
 class Controller:
@@ -111,9 +117,12 @@ class Controller:
         self.in_catch_since: float | None = None
         self.gate = SampleGate(supervision.max_theta_rate, supervision.max_x_rate, supervision.theta_margin,
                                supervision.x_margin)
+        # a rig without dry friction is never at rest upright: there "nothing moves at all" is a frozen encoder
         self.innovations = InnovationMonitor(block=max(10, round(supervision.stuck_window / design.dt)),
                                              theta_count=supervision.theta_margin / 3,
-                                             x_count=supervision.x_margin / 3)
+                                             x_count=supervision.x_margin / 3, hold_force=supervision.hold_force,
+                                             min_frozen=max(2, round(0.02 / design.dt)),
+                                             fixed_point=supervision.frictionless)
         self._stuck = False
         self.last_good_time: float | None = None
         self.sample_ok = False
@@ -270,7 +279,8 @@ class Controller:
         if r.sample is not None and self.mode == Mode.BALANCING and self.estimator.initialised:
             x_hat = self.estimator.state
             self._stuck = self.innovations.add(r.theta, r.x, r.theta - x_hat[0], r.x - x_hat[2],
-                                               self.estimator.innovation_nis(r.theta, r.x))
+                                               self.estimator.innovation_nis(r.theta, r.x),
+                                               self.sup.force_per_volt * self.u)
         self.sample_ok = r.sample is not None and self._innovation_gate(r, now) and self.gate.accept(t, r.theta, r.x)
         if self.sample_ok:
             self.estimator.update(r.theta, r.x)
@@ -286,11 +296,27 @@ class Controller:
             return Command(0.0, False, self.last_sample_ref)
         x0, x1, x2, x3 = self.estimator.state
         k0, k1, k2, k3 = self.k
-        u = -(k0 * x0 + k1 * x1 + k2 * x2 + k3 * x3)
+        u = -(k0 * x0 + k1 * x1 + k2 * x2 + k3 * x3) + self.friction_compensation()
         limit = self.sup.v_limit
         u = max(-limit, min(limit, u)) if math.isfinite(u) else 0.0
         self.u = u
         return Command(u, True, self.last_sample_ref)
+
+    def friction_compensation(self) -> float:
+        """The input [V] that cancels the friction the design expects (docs/friction.md).
+
+        ``observer``: minus the estimated force on the cart, as a voltage; ``feedforward``: the Coulomb
+        force as a voltage in the direction of the estimated cart velocity, outside the deadband (inside
+        it, nothing: the sign of a velocity within its noise would chatter); ``none``: 0.
+        """
+        d = self.design
+        if d.observer is not None:
+            return -d.observer.cancel_gain * self.estimator.disturbance
+        if d.coulomb_v > 0.0:
+            v = self.estimator.state[3]
+            if abs(v) > d.ff_deadband:
+                return math.copysign(d.coulomb_v, v)
+        return 0.0
 
     def finish(self) -> None:
         """Time update of the estimator with the input that was applied."""

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hil.control.disturbance import DisturbanceObserver, make_observer, observer_from_report, observer_report
 from hil.control.model import STATE_NAMES, LinearModel, drive_equivalent, force_model, linear_model
 from hil.errors import DesignError
 from hil.params import RigParams
@@ -24,6 +25,11 @@ class Design:
     discretisation; G_d: how a force disturbance [N] enters per sample; Qn, Rn: Kalman process and
     measurement covariances; L_pred: Kalman predictor gain (python-control's ``dlqe``); K_f: the
     measurement-update gain the filter converges to; P: steady prior covariance.
+
+    Friction compensation (docs/friction.md): ``friction`` is ``observer`` (``observer`` holds the filter
+    augmented with a force on the cart, whose estimate the controller cancels), ``feedforward`` (the
+    controller adds ``coulomb_v`` [V] in the direction of the estimated cart velocity once it exceeds
+    ``ff_deadband`` [m/s]) or ``none``.
     """
 
     model: LinearModel
@@ -43,6 +49,10 @@ class Design:
     poles_c: np.ndarray
     poles_d: np.ndarray
     estimator_poles: np.ndarray
+    friction: str = "none"
+    observer: DisturbanceObserver | None = None
+    coulomb_v: float = 0.0
+    ff_deadband: float = 0.0
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -172,10 +182,34 @@ def make_design(
     est_poles = np.asarray(est_poles)
     if not np.all(np.abs(est_poles) < 1):
         raise DesignError(f"Kalman filter is not stable: |poles| {np.abs(est_poles)}")
+    friction = p.control.friction if kind == "voltage" else "none"
+    observer = None
+    coulomb_v = ff_deadband = 0.0
+    if friction == "observer":
+        observer = make_observer(model.A, model.B, disturbance_input(p, kind), C, dt,
+                                 force_noise=p.estimator.force_noise, drift_noise=p.estimator.disturbance_drift,
+                                 Rn=Rn)
+    elif friction == "feedforward":
+        coulomb_v, ff_deadband = feedforward_terms(p, P)
     return Design(
         model=model, dt=dt, Q=Q, R=R, K_c=K_c, K_d=K_d, Ad=Ad, Bd=Bd, G_d=G_d, Qn=G_d @ Qn @ G_d.T,
         Rn=Rn, L_pred=L_pred, K_f=K_f, P=P, poles_c=poles_c, poles_d=poles_d, estimator_poles=est_poles,
+        friction=friction, observer=observer, coulomb_v=coulomb_v, ff_deadband=ff_deadband,
     )
+
+
+FF_DEADBAND_SIGMAS = 3.0  # the feed-forward's deadband in standard deviations of the cart velocity estimate
+
+
+def feedforward_terms(p: RigParams, P: np.ndarray) -> tuple[float, float]:
+    """The friction feed-forward: the Coulomb force as a voltage [V], and its deadband [m/s].
+
+    The voltage is ``cartpole.coulomb`` / force per volt (the design's own figure for the friction). The
+    deadband is :data:`FF_DEADBAND_SIGMAS` standard deviations of the filter's cart velocity estimate (its
+    steady prior covariance): below that, the sign of the estimate is quantisation noise and switching on
+    it would chatter.
+    """
+    return p.cartpole.coulomb / p.drive.force_per_volt, FF_DEADBAND_SIGMAS * float(np.sqrt(P[3, 3]))
 
 
 def _cplx(z: np.ndarray) -> list[list[float]]:
@@ -211,6 +245,8 @@ def design_report(d: Design) -> dict[str, object]:
         "disturbance_input": d.G_d.tolist(),
         "controllable": True,
         "observable": True,
+        "friction": {"mode": d.friction, "coulomb_v": d.coulomb_v, "feedforward_deadband_m_s": d.ff_deadband,
+                     "observer": observer_report(d.observer) if d.observer is not None else None},
     }
 
 
@@ -245,7 +281,17 @@ def design_from_report(rep: dict) -> Design:
         raise DesignError("design report: the Kalman filter is not stable")
     model = LinearModel(A=arr["A"], B=arr["B"], C=arr["C"], D=arr["D"].reshape(2, 1), input=kind)
     K_c = arr["K_continuous"].reshape(1, 4)
+    fr = rep.get("friction") or {"mode": "none"}
+    try:
+        mode = str(fr["mode"])
+        coulomb_v, ff_deadband = float(fr.get("coulomb_v", 0.0)), float(fr.get("feedforward_deadband_m_s", 0.0))
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        raise DesignError(f"design report: friction: {err}") from None
+    if mode not in ("observer", "feedforward", "none"):
+        raise DesignError(f"design report: unknown friction mode {mode!r}")
+    observer = observer_from_report(fr.get("observer") or {}) if mode == "observer" else None
     return Design(model=model, dt=dt, Q=np.diag(arr["Q"]), R=R, K_c=K_c, K_d=K_d, Ad=arr["Ad"], Bd=arr["Bd"],
                   G_d=arr["disturbance_input"].reshape(4, -1), Qn=arr["process_noise"], Rn=arr["measurement_noise"],
                   L_pred=arr["kalman_predictor_gain"], K_f=arr["kalman_gain"], P=arr["kalman_covariance"],
-                  poles_c=np.linalg.eigvals(arr["A"] - arr["B"] @ K_c), poles_d=poles_d, estimator_poles=est)
+                  poles_c=np.linalg.eigvals(arr["A"] - arr["B"] @ K_c), poles_d=poles_d, estimator_poles=est,
+                  friction=mode, observer=observer, coulomb_v=coulomb_v, ff_deadband=ff_deadband)

@@ -10,6 +10,9 @@ After a (re)start from a measurement the filter runs filterpy's full covariance 
 uncertainty; then it switches to filterpy's steady-state form (``update_steadystate`` /
 ``predict_steadystate``) with the gain of the design's Riccati solution, where the covariance has
 converged anyway, at a fifth of the cost per cycle. ``steady=False`` never switches.
+
+A design with a disturbance observer (``design.observer``, see :mod:`hil.control.disturbance`) runs the
+filter on the augmented model: a fifth state, the force on the cart [N], kept in ``disturbance``.
 """
 
 from __future__ import annotations
@@ -24,23 +27,31 @@ class StateEstimator:
     """Kalman filter over x = [theta, theta_dot, x, x_dot] from z = [theta, x]."""
 
     def __init__(self, design: Design, *, steady: bool = True, transient: int = 100) -> None:
-        kf = KalmanFilter(dim_x=4, dim_z=2, dim_u=1)
-        kf.F = design.Ad.copy()
-        kf.B = design.Bd.copy()
-        kf.H = design.model.C.copy()
-        kf.Q = design.Qn.copy()
+        o = design.observer
+        F, B, C, Q, K, P = (design.Ad, design.Bd, design.model.C, design.Qn, design.K_f, design.P) if o is None \
+            else (o.Ad, o.Bd, o.C, o.Qn, o.K_f, o.P)
+        n = F.shape[0]
+        kf = KalmanFilter(dim_x=n, dim_z=2, dim_u=1)
+        kf.F = F.copy()
+        kf.B = B.copy()
+        kf.H = C.copy()
+        kf.Q = Q.copy()
         kf.R = design.Rn.copy()
-        kf.K = design.K_f.copy()
-        kf.P = design.P.copy()
+        kf.K = K.copy()
+        kf.P = P.copy()
         self.kf = kf
         self.steady_allowed = steady
-        C, P, R = design.model.C, design.P, design.Rn
+        R = design.Rn
         S = C @ P @ C.T + R  # steady innovation covariance
         self._S_inv = np.linalg.inv(S).tolist()
         self._S_sigma = (float(np.sqrt(S[0, 0])), float(np.sqrt(S[1, 1])))
-        # initial uncertainty: the measured states to their noise, the velocities to 1 rad/s and 0.5 m/s
-        self._P0 = np.diag([design.Rn[0, 0], 1.0, design.Rn[1, 1], 0.25])
-        self._P_ss = design.P.copy()
+        # initial uncertainty: the measured states to their noise, the velocities to 1 rad/s and 0.5 m/s,
+        # a disturbance force to the steady uncertainty plus 1 N
+        p0 = [design.Rn[0, 0], 1.0, design.Rn[1, 1], 0.25] + ([P[4, 4] + 1.0] if n == 5 else [])
+        self._P0 = np.diag(p0)
+        self._P_ss = P.copy()
+        self._n = n
+        self.disturbance = 0.0  # the estimated force on the cart [N] (0 without an observer)
         self.transient = transient
         self._full_left = 0
         self.initialised = False
@@ -53,7 +64,8 @@ class StateEstimator:
 
     def reset(self, theta: float, x: float) -> None:
         """Start from a measurement with zero velocities."""
-        self.kf.x = np.array([[theta], [0.0], [x], [0.0]])
+        self.kf.x = np.zeros((self._n, 1))
+        self.kf.x[0, 0], self.kf.x[2, 0] = theta, x
         self.kf.P = self._P0.copy()
         self._full_left = self.transient
         self.initialised = True
@@ -124,3 +136,5 @@ class StateEstimator:
     def _snapshot(self) -> None:
         x = self.kf.x.ravel().tolist()
         self.state = (x[0], x[1], x[2], x[3])
+        if self._n == 5:
+            self.disturbance = x[4]

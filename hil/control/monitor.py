@@ -4,11 +4,13 @@
 allows in the time between them (a glitch, a corrupted frame whose CRC happened to hold). A rejected
 sample is treated as lost: the filter predicts only.
 
-:class:`InnovationMonitor` watches the innovations of every sample while balancing. With a working
-encoder they are quantisation noise and unmodelled motion: the NIS wanders (mean ~2, standard deviation
-~2 for two measurements) and the counts change every few milliseconds. A stuck encoder freezes the
-measurement while the filter keeps predicting: the innovation drifts with counts that never change, or
-filter and controller settle on a fixed point where the innovation is constant.
+:class:`InnovationMonitor` watches the counts, the innovations and the drive force of every sample while
+balancing. A stuck encoder freezes the measurement while the filter keeps predicting and the controller
+keeps pushing: the innovation drifts with counts that never change, or the controller pushes the cart
+harder than any dry friction could hold it and neither count moves. Dry friction really holds a cart
+still (and pivot friction a pendulum) while the model predicts small motion, so "nothing moves" alone
+is no evidence on a real rig: a frozen encoder on a rig at rest cannot be told from the rig at rest
+until the command would have moved the cart (docs/friction.md).
 """
 
 from __future__ import annotations
@@ -48,64 +50,79 @@ class SampleGate:
 
 @dataclass
 class InnovationMonitor:
-    """Finds a stuck encoder from the innovations of every sample, block by block.
+    """Finds a stuck encoder from frozen counts, the innovations and the drive force, sample by sample.
 
-    Fed, while balancing, each sample's measurement and its innovation against the prediction (before the
-    update, accepted or not). A block of ``block`` samples says *stuck* when either
+    Fed, while balancing, each sample's measurement, its innovation against the prediction (before the
+    update, accepted or not), its NIS and the drive force [N] the command put on the cart. Since the counts
+    last changed on either axis (the *frozen span*), it says *stuck* when the span is at least
+    ``min_frozen`` samples long and
 
-    - the measurement did not change by a single count on either axis while the innovation moved by more
-      than ``moving_counts`` counts: the filter predicts motion the encoder does not show; or
-    - the measurement did not change by a single count on either axis and the NIS did not vary either
-      (standard deviation below ``min_std``): filter and controller have settled on a frozen reading.
+    - the innovation moved by more than ``moving_counts`` counts on either axis: the filter predicts a
+      motion the encoder does not show; or
+    - the drive force stayed above ``hold_force`` [N] for the last ``min_frozen`` samples: no dry friction
+      holds a cart against that, so a live encoder would have shown it move; or
+    - with ``fixed_point`` (a design that assumes no friction) the NIS did not vary over a block of ``block``
+      samples of the span (standard deviation below ``min_std``): filter and controller have settled on a
+      frozen reading, which a frictionless upright pendulum never does.
 
-    Both need counts frozen on both axes: a well-predicted motion also gives a near-constant NIS (a slow loop
-    with a long pendulum at rest and a cart creeping back to the centre, counts changing every sample). A
-    working encoder on a balancing pendulum changes its counts every few milliseconds, and when it does
-    not, the prediction does not move by more than a count or so either.
+    All need counts frozen on both axes: a well-predicted motion also gives a near-constant NIS (a slow loop
+    with a long pendulum at rest and a cart creeping back to the centre, counts changing every sample).
     """
 
     block: int
     theta_count: float
     x_count: float
-    moving_counts: float = 2.0
+    moving_counts: float = 3.0
     min_std: float = 0.05
+    hold_force: float = math.inf
+    min_frozen: int = 20
+    fixed_point: bool = True
     n: int = 0
     last_reason: str = ""
 
     def __post_init__(self) -> None:
+        self.z_last: tuple[float, float] | None = None
         self.reset()
 
     def reset(self) -> None:
-        """Start a new block."""
-        self.n, self.total, self.total_sq = 0, 0.0, 0.0
-        self.z_lo = [math.inf, math.inf]
-        self.z_hi = [-math.inf, -math.inf]
+        """Start a new frozen span (forget the last counts too)."""
+        self.z_last = None
+        self._new_span()
+
+    def _new_span(self) -> None:
+        self.n, self.pushed, self.total, self.total_sq = 0, 0, 0.0, 0.0
         self.y_lo = [math.inf, math.inf]
         self.y_hi = [-math.inf, -math.inf]
 
-    def add(self, z_theta: float, z_x: float, y_theta: float, y_x: float, nis: float) -> bool:
-        """Take one sample; True when a full block says the encoder is stuck (``last_reason`` says why)."""
+    def add(self, z_theta: float, z_x: float, y_theta: float, y_x: float, nis: float,
+            force: float = 0.0) -> bool:
+        """Take one sample; True when the frozen span says the encoder is stuck (``last_reason`` says why)."""
+        if self.z_last != (z_theta, z_x):
+            self.z_last = (z_theta, z_x)
+            self._new_span()
         self.n += 1
         self.total += nis
         self.total_sq += nis * nis
-        for i, (z, y) in enumerate(((z_theta, y_theta), (z_x, y_x))):
-            self.z_lo[i] = min(self.z_lo[i], z)
-            self.z_hi[i] = max(self.z_hi[i], z)
+        self.pushed = self.pushed + 1 if abs(force) > self.hold_force else 0
+        for i, y in enumerate((y_theta, y_x)):
             self.y_lo[i] = min(self.y_lo[i], y)
             self.y_hi[i] = max(self.y_hi[i], y)
-        if self.n < self.block:
-            return False
-        mean = self.total / self.n
-        std = math.sqrt(max(0.0, self.total_sq / self.n - mean * mean))
-        frozen = all(self.z_hi[i] == self.z_lo[i] for i in (0, 1))
-        moved = max((self.y_hi[0] - self.y_lo[0]) / self.theta_count, (self.y_hi[1] - self.y_lo[1]) / self.x_count)
         n = self.n
-        self.reset()
-        if frozen and moved > self.moving_counts:
-            self.last_reason = (f"the counts did not change in {n} samples while the prediction moved "
-                                f"{moved:.0f} counts")
+        if n < self.min_frozen:
+            return False
+        moved = max((self.y_hi[0] - self.y_lo[0]) / self.theta_count, (self.y_hi[1] - self.y_lo[1]) / self.x_count)
+        if moved > self.moving_counts:
+            self.last_reason = f"the counts did not change in {n} samples while the prediction moved {moved:.0f} counts"
             return True
-        if frozen and std < self.min_std:
-            self.last_reason = f"the counts and the innovations froze (NIS std {std:.3g} over {n} samples)"
+        if self.pushed >= self.min_frozen:
+            self.last_reason = (f"the counts did not change in {n} samples while the cart was pushed with more than "
+                                f"{self.hold_force:.2g} N (the most dry friction is trusted to hold)")
             return True
+        if self.fixed_point and n % self.block == 0:  # the NIS of each block of the span, on its own
+            mean = self.total / self.block
+            std = math.sqrt(max(0.0, self.total_sq / self.block - mean * mean))
+            self.total = self.total_sq = 0.0
+            if std < self.min_std:
+                self.last_reason = f"the counts and the innovations froze (NIS std {std:.3g} over {self.block} samples)"
+                return True
         return False
