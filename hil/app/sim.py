@@ -46,6 +46,7 @@ class SimConfig:
 
     duration: float = 5.0
     theta0: float = 0.2
+    theta_dot0: float = 0.0  # initial pendulum rate [rad/s]
     x0: float = 0.0
     rate: float = 1000.0
     lockstep: bool = True
@@ -94,6 +95,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     t0 = clock.now()
     rig = Rig(p, rig_io, codec=codec, theta0=cfg.theta0, x0=cfg.x0, disturbance_std=cfg.disturbance,
               seed=cfg.seed, t0=t0, faults=cfg.faults, hold=cfg.hold)
+    rig.plant.s.theta_dot = cfg.theta_dot0
     node = ControlNode(RigInterface(ctl_io, codec, p.encoders),
                        Controller(design, Supervision.from_params(p), recover=cfg.recover))
     period = 1.0 / cfg.rate

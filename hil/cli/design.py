@@ -52,6 +52,10 @@ def register(sub: Any) -> argparse.ArgumentParser:
     d.add_argument("--input", choices=INPUT_KINDS, default=None, help="model input (default voltage)")
     add_design_arguments(d)
     d.add_argument("--json", action="store_true", help="machine-readable output")
+    d.add_argument("-o", "--output", metavar="FILE.json", default=None,
+                   help="also write the design, with its catch region, as JSON (for hil sim/run --design)")
+    d.add_argument("--no-catch-region", action="store_true",
+                   help="skip the catch region (its grid of nonlinear simulations takes seconds)")
     d.set_defaults(func=cmd_design)
     return d
 
@@ -67,10 +71,20 @@ def cmd_design(args: argparse.Namespace) -> int:
 
     p = params_from_args(args)
     d = design_from_args(args, p)
+    if not args.no_catch_region and d.model.input == "voltage" and d.catch is None:
+        from hil.app.catch_region import with_catch_region
+
+        d = with_catch_region(p, d)
     rep = design_report(d)
     tfs = {k: tf_coefficients(v) for k, v in transfer_functions(d.model).items()}
     rep["transfer_functions"] = tfs
     rep["params"] = p.name
+    if args.output:
+        try:
+            with open(args.output, "w", encoding="utf-8") as fh:
+                fh.write(dumps_json(rep) + "\n")
+        except OSError as err:
+            raise HilError(f"cannot write {args.output}: {err}") from None
     if args.json:
         print(dumps_json(rep))
         return EXIT_OK
@@ -85,8 +99,25 @@ def cmd_design(args: argparse.Namespace) -> int:
     print("closed-loop poles (continuous): " + ", ".join(f"{re:.3f}{im:+.3f}j" for re, im in rep["poles_continuous"]))
     print("closed-loop poles (discrete):   " + ", ".join(f"{re:.5f}{im:+.5f}j" for re, im in rep["poles_discrete"]))
     print("Kalman gain (measurement update, columns theta, x) =\n" + _fmt_matrix(d.K_f))
+    if d.friction != "none":
+        print(f"friction compensation: {d.friction}"
+              + (f" ({d.coulomb_v:.3f} V beyond {d.ff_deadband * 1e3:.2f} mm/s)" if d.friction == "feedforward" else ""))
+    if d.catch is not None:
+        _print_catch_region(d.catch)
     for name, tf in tfs.items():
         num = ", ".join(f"{c:.5g}" for c in tf["num"])
         den = ", ".join(f"{c:.5g}" for c in tf["den"])
         print(f"{name}: num [{num}]  den [{den}]")
     return EXIT_OK
+
+
+def _print_catch_region(c: Any) -> None:
+    """The catch region as a table of recovered rates per angle, and what the catches needed."""
+    print(f"catch region (recovered from rest-cart starts; the controller arms inside {c.margin:.0%} of it):")
+    for th, lo, hi in zip(c.thetas, c.lo, c.hi):
+        rates = f"theta_dot in [{lo:+.1f}, {hi:+.1f}] rad/s" if lo <= hi else "none"
+        print(f"    theta {th:+.2f} rad: {rates}   (and the mirror image)")
+    lim = f"{c.current_limit:g} A" if c.current_limit > 0 else "no current limit"
+    print(f"catches need up to {c.peak_voltage:.1f} V and {c.peak_current:.2f} A (driver: {c.v_limit:g} V, {lim})")
+    for why in c.within_driver:
+        print(f"  beyond the driver: {why}")

@@ -28,7 +28,7 @@ def register(sub: Any) -> argparse.ArgumentParser:
     """Add ``sim`` to ``hil``'s subparsers."""
     s = sub.add_parser("sim", help="rig + controller in one process on python-can's virtual bus")
     add_params_arguments(s)
-    add_design_arguments(s)
+    add_design_arguments(s, frozen=True)
     s.add_argument("--duration", type=number_in(1e-3, MAX_SIM_DURATION_S, " s"), default=5.0,
                    help="simulated seconds (default 5, at most a day)")
     s.add_argument("--theta0", type=finite, default=0.2, help="initial pendulum angle from upright [rad]")

@@ -4,7 +4,8 @@
 what it must write. States:
 
     IDLE       bus up, no encoder data yet: 0 V, disabled
-    ARMED      data fresh, waiting for |theta| < catch angle and |x| < x_max for catch_dwell: 0 V, disabled
+    ARMED      data fresh, waiting for |theta| < catch angle and |x| < x_max for catch_dwell, and (theta,
+               theta_dot) inside the design's catch region when it has one: 0 V, disabled
     BALANCING  u = -K x_hat plus the friction compensation, clamped to the driver limit, enabled
     STOPPED    asked to stop (end of run, SIGINT/SIGTERM): 0 V, disabled
     FAULT      a limit, stale data, a driver fault, bus errors or a foreign command: 0 V, disabled
@@ -115,6 +116,8 @@ class Controller:
         self.last_sample_ref = 0
         self.cycles_without_sample = 0
         self.in_catch_since: float | None = None
+        # the design's catch region bounds the angle when it has one; else limits.catch_angle
+        self.catch_angle = design.catch.max_angle if design.catch is not None else supervision.catch_angle
         self.gate = SampleGate(supervision.max_theta_rate, supervision.max_x_rate, supervision.theta_margin,
                                supervision.x_margin)
         # a rig without dry friction is never at rest upright: there "nothing moves at all" is a frozen encoder
@@ -210,18 +213,21 @@ class Controller:
             age = math.inf if self.last_good_time is None else t - self.last_good_time
             self._fault(t, f"encoder data stale ({age * 1e3:.1f} ms > {self.sup.stale_time * 1e3:.0f} ms)", "stale")
             return
-        theta, _, x, _ = self.estimator.state
+        theta, theta_dot, x, _ = self.estimator.state
         if self.mode == Mode.ARMED:
-            # Outside the catch region the linear filter means nothing: restart it from each sample.
-            # Inside, let it run catch_dwell seconds (velocities converge) before taking over.
-            if self.sample_ok and (abs(r.theta) >= self.sup.catch_angle or abs(r.x) >= self.sup.x_max):
+            # Outside the catch angle the linear filter means nothing: restart it from each sample.
+            # Inside, let it run catch_dwell seconds (velocities converge) before taking over, and take over
+            # only inside the design's catch region (angle and rate) when it has one.
+            if self.sample_ok and (abs(r.theta) >= self.catch_angle or abs(r.x) >= self.sup.x_max):
                 self.estimator.reset(r.theta, r.x)
                 self.in_catch_since = None
                 self.innovations.reset()
             elif self.sample_ok and self.in_catch_since is None:
                 self.in_catch_since = t
+            region = self.design.catch
             if self.in_catch_since is not None and t - self.in_catch_since >= self.sup.catch_dwell - 1e-9 \
-                    and abs(theta) < self.sup.catch_angle and abs(x) < self.sup.x_max:
+                    and abs(theta) < self.catch_angle and abs(x) < self.sup.x_max \
+                    and (region is None or region.inside(theta, theta_dot)):
                 self.mode = Mode.BALANCING
                 self.balance_start = t
             return

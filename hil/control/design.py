@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hil.control.catch import CatchRegion, region_from_report, region_report
 from hil.control.disturbance import DisturbanceObserver, make_observer, observer_from_report, observer_report
 from hil.control.model import STATE_NAMES, LinearModel, drive_equivalent, force_model, linear_model
 from hil.errors import DesignError
@@ -53,6 +54,7 @@ class Design:
     observer: DisturbanceObserver | None = None
     coulomb_v: float = 0.0
     ff_deadband: float = 0.0
+    catch: CatchRegion | None = None  # where the controller arms (hil.app.catch_region); None: limits.catch_angle
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -247,6 +249,7 @@ def design_report(d: Design) -> dict[str, object]:
         "observable": True,
         "friction": {"mode": d.friction, "coulomb_v": d.coulomb_v, "feedforward_deadband_m_s": d.ff_deadband,
                      "observer": observer_report(d.observer) if d.observer is not None else None},
+        "catch_region": region_report(d.catch) if d.catch is not None else None,
     }
 
 
@@ -290,8 +293,12 @@ def design_from_report(rep: dict) -> Design:
     if mode not in ("observer", "feedforward", "none"):
         raise DesignError(f"design report: unknown friction mode {mode!r}")
     observer = observer_from_report(fr.get("observer") or {}) if mode == "observer" else None
+    try:
+        catch = region_from_report(rep["catch_region"]) if rep.get("catch_region") else None
+    except ValueError as err:
+        raise DesignError(f"design report: {err}") from None
     return Design(model=model, dt=dt, Q=np.diag(arr["Q"]), R=R, K_c=K_c, K_d=K_d, Ad=arr["Ad"], Bd=arr["Bd"],
                   G_d=arr["disturbance_input"].reshape(4, -1), Qn=arr["process_noise"], Rn=arr["measurement_noise"],
                   L_pred=arr["kalman_predictor_gain"], K_f=arr["kalman_gain"], P=arr["kalman_covariance"],
                   poles_c=np.linalg.eigvals(arr["A"] - arr["B"] @ K_c), poles_d=poles_d, estimator_poles=est,
-                  friction=mode, observer=observer, coulomb_v=coulomb_v, ff_deadband=ff_deadband)
+                  friction=mode, observer=observer, coulomb_v=coulomb_v, ff_deadband=ff_deadband, catch=catch)
