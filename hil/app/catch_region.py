@@ -2,8 +2,9 @@
 
 Each start (theta0, theta_dot0) with the cart at rest at the centre runs ``horizon`` seconds of the
 firmware simulator's plant (the project's full nonlinear cart-pole with motor, amplifier current limit,
-friction and end stops) under the discrete loop from the moment the controller arms: the design's gain on the true state (the Kalman filter's error is left to the margin), clamped to the driver's voltage
-limit, held for one period. A start is recovered when |theta| stays below ``limits.theta_max``, |x| below
+friction and end stops) under the discrete loop from the moment the controller arms: the design's gain on
+the true state (the Kalman filter's error is left to the margin), clamped to the driver's voltage limit,
+held for one period. A start is recovered when |theta| stays below ``limits.theta_max``, |x| below
 ``limits.x_max``, and it ends upright within the settle band. The voltage the gain asked for and the
 armature current the motor would draw without a current limit, (V - Ke x_dot) / R, are kept as the catch's
 needs, to say whether the driver can supply them.
@@ -36,7 +37,7 @@ def catch(p: RigParams, d: Design, theta0: float, theta_dot0: float, *,
     k = np.asarray(d.K_d, dtype=float).ravel()
     lim, v_lim, ke, R = p.limits, p.driver.v_limit, back_emf(p.drive, 1.0), p.drive.R
     peak_v = peak_i = 0.0
-    for n in range(round(horizon / d.dt)):
+    for _ in range(round(horizon / d.dt)):
         s = plant.s
         if abs(s.theta) > lim.theta_max or abs(s.x) > lim.x_max:
             return False, peak_v, peak_i

@@ -100,8 +100,8 @@ def cmd_design(args: argparse.Namespace) -> int:
     print("closed-loop poles (discrete):   " + ", ".join(f"{re:.5f}{im:+.5f}j" for re, im in rep["poles_discrete"]))
     print("Kalman gain (measurement update, columns theta, x) =\n" + _fmt_matrix(d.K_f))
     if d.friction != "none":
-        print(f"friction compensation: {d.friction}"
-              + (f" ({d.coulomb_v:.3f} V beyond {d.ff_deadband * 1e3:.2f} mm/s)" if d.friction == "feedforward" else ""))
+        ff = f" ({d.coulomb_v:.3f} V beyond {d.ff_deadband * 1e3:.2f} mm/s)" if d.friction == "feedforward" else ""
+        print(f"friction compensation: {d.friction}{ff}")
     if d.catch is not None:
         _print_catch_region(d.catch)
     for name, tf in tfs.items():

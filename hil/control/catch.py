@@ -68,6 +68,9 @@ class CatchRegion:
                        f"(clamped: the region is what the clamp still recovers)")
         if self.current_limit > 0 and self.peak_current > self.current_limit + 1e-9:
             out.append(f"the motor draws up to {self.peak_current:.1f} A > the driver's {self.current_limit:g} A")
+        if self.current_limit == 0:
+            out.append(f"no current limit set (driver.current_limit = 0): the amplifier must supply "
+                       f"{self.peak_current:.1f} A")
         return out
 
 
