@@ -167,7 +167,7 @@ class Estimator:
 
     force_noise: float = 0.5
     meas_noise_scale: float = 1.0
-    disturbance_drift: float = 0.02  # [N] per sample: the random walk of the observer's force on the cart
+    disturbance_drift: float = 0.6  # [N/sqrt(s)]: the random walk of the observer's force on the cart
 
 
 @dataclass(frozen=True)

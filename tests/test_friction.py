@@ -70,7 +70,9 @@ def test_an_encoder_frozen_while_the_rig_moves_is_found_within_150_ms(coulomb: f
 
 
 def test_on_a_frictionless_design_an_encoder_frozen_at_rest_is_found_too():
-    """The ideal rig is never at rest upright: frozen counts with frozen innovations are a frozen encoder (within
-    two of the watch's 100 ms blocks)."""
-    found = stuck_fault_after(params.load("default"), 4.5)
-    assert found is not None and found <= 0.25
+    """The ideal rig is never at rest upright: frozen counts with frozen innovations are a frozen encoder. At rest
+    there is nothing to see for longer (the 100 ms blocks of the watch before this change took 321 ms from 3 s);
+    the pendulum left alone needs about 0.96 s to reach the angle limit (tests/test_faults.py)."""
+    for at in (3.5, 4.5):
+        found = stuck_fault_after(params.load("default"), at)
+        assert found is not None and found <= 0.35

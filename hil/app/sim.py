@@ -218,6 +218,14 @@ def frame_counts(node: ControlNode, rig: Rig) -> dict[str, Any]:
     }
 
 
+def _reversals_per_s(v: np.ndarray, t: np.ndarray) -> float | None:
+    """How often [1/s] the command ``v`` [V] changes sign (chatter), zeros skipped; None for no span."""
+    if t.size < 2 or t[-1] <= t[0]:
+        return None
+    s = np.sign(v[v != 0])
+    return float(np.count_nonzero(np.diff(s))) / float(t[-1] - t[0])
+
+
 def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: float, wall_seconds: float,
               rate: float) -> dict[str, Any]:
     """The run's summary (what ``hil sim --json`` prints)."""
@@ -245,7 +253,8 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
         "settle_time_s": settle,
         "max_abs_theta_rad": float(np.max(np.abs(theta))) if theta.size else math.nan,
         "second_half": {"max_abs_theta_rad": float(np.max(np.abs(theta[late]))) if late.any() else None,
-                        "cart_peak_to_peak_m": float(np.ptp(x[late])) if late.any() else None},
+                        "cart_peak_to_peak_m": float(np.ptp(x[late])) if late.any() else None,
+                        "voltage_reversals_per_s": _reversals_per_s(tel["voltage"][late], t[late])},
         "max_abs_x_m": float(np.max(np.abs(x))) if x.size else math.nan,
         "final_theta_rad": final_theta,
         "final_x_m": float(x[-1]) if x.size else math.nan,

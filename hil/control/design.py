@@ -189,7 +189,8 @@ def make_design(
     coulomb_v = ff_deadband = 0.0
     if friction == "observer":
         observer = make_observer(model.A, model.B, disturbance_input(p, kind), C, dt,
-                                 force_noise=p.estimator.force_noise, drift_noise=p.estimator.disturbance_drift,
+                                 force_noise=p.estimator.force_noise,
+                                 drift_noise=p.estimator.disturbance_drift * float(np.sqrt(dt)),
                                  Rn=Rn)
     elif friction == "feedforward":
         coulomb_v, ff_deadband = feedforward_terms(p, P)
