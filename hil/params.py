@@ -143,7 +143,7 @@ class Limits:
     x_max: float = 0.30
     catch_angle: float = 0.3
     stale_time: float = 0.02
-    hold_force: float = 2.0  # [N] the most a resting cart's dry friction is trusted to hold (stuck-encoder watch)
+    hold_force: float = 1.0  # [N] the most a resting cart's dry friction is trusted to hold (stuck-encoder watch)
 
 
 @dataclass(frozen=True)
