@@ -95,3 +95,61 @@ def test_a_frozen_design_rebuilds_exactly_and_is_checked():
         design.design_from_report(rep)
     with pytest.raises(DesignError, match="not a design report"):
         design.design_from_report({"A": 1})
+
+
+# -- friction compensation (docs/friction.md) ---------------------------------------------------------------------
+def test_the_observer_is_the_plain_model_plus_a_force_state_that_enters_like_the_drive():
+    p = params.load("default")
+    d = design.make_design(p)
+    o = d.observer
+    assert d.friction == "observer" and o is not None
+    assert np.allclose(o.Ad[:4, :4], d.Ad) and np.allclose(o.Bd[:4], d.Bd) and o.Bd[4, 0] == 0
+    assert o.Ad[4, 4] == 1.0 and np.allclose(o.Ad[4, :4], 0.0)  # a random walk
+    # a force of c B is an input of 1: the cancel gain is 1 / (force per volt)
+    assert o.cancel_gain == pytest.approx(1.0 / p.drive.force_per_volt, rel=1e-9)
+    assert np.all(np.abs(o.poles) < 1)
+
+
+def test_the_observer_finds_a_constant_force_on_the_cart():
+    """The filter's own discrete model with 0.7 N pushing the cart: the estimate converges to 0.7 N."""
+    from hil.control.estimator import StateEstimator
+
+    p = params.load("default")
+    d = design.make_design(p)
+    est = StateEstimator(d)
+    x, u, force = np.zeros(4), 0.0, 0.7
+    G = d.G_d.ravel()
+    est.reset(0.0, 0.0)
+    for _ in range(3000):
+        est.update(float(x[0]), float(x[2]))
+        u = -float(d.K_d.ravel() @ np.array(est.state)) - d.observer.cancel_gain * est.disturbance
+        est.predict(u)
+        x = d.Ad @ x + d.Bd.ravel() * u + G * force
+    assert est.disturbance == pytest.approx(force, rel=0.02)
+    assert abs(x[2]) < 1e-4  # cancelled: the cart is back at the centre
+
+
+def test_the_feedforward_is_the_coulomb_force_as_a_voltage_with_a_deadband_from_the_velocity_noise():
+    p = params.load("default", ["control.friction=feedforward", "cartpole.coulomb=0.5"])
+    d = design.make_design(p)
+    assert d.observer is None
+    assert d.coulomb_v == pytest.approx(0.5 / p.drive.force_per_volt)
+    assert d.ff_deadband == pytest.approx(design.FF_DEADBAND_SIGMAS * np.sqrt(d.P[3, 3]))
+
+
+@pytest.mark.parametrize("mode", ["observer", "feedforward", "none"])
+def test_a_frozen_design_keeps_its_friction_compensation(mode: str):
+    import json
+
+    d = design.make_design(params.load("default", [f"control.friction={mode}", "cartpole.coulomb=0.5"]))
+    back = design.design_from_report(json.loads(json.dumps(design.design_report(d))))
+    assert (back.friction, back.coulomb_v, back.ff_deadband) == (d.friction, d.coulomb_v, d.ff_deadband)
+    if mode == "observer":
+        assert np.allclose(back.observer.K_f, d.observer.K_f) and back.observer.cancel_gain == d.observer.cancel_gain
+    else:
+        assert back.observer is None
+
+
+def test_an_unknown_friction_mode_is_refused():
+    with pytest.raises(params.ParamsError, match="control.friction"):
+        params.load("default", ["control.friction=grease"])

@@ -22,6 +22,9 @@ from hil.control.design import make_design
 THETA_BAND = math.radians(0.5)  # the issue's +-0.5 deg [rad]
 CART_PP = {0.5: 0.010, 1.0: 0.020}  # the cart peak-to-peak after settling [m], by Coulomb force [N]
 FOUND_WITHIN_S = 0.150  # a frozen encoder is found within this [s]
+# the command's sign changes per second: the ideal rig's own command reverses 12-18 times a second on quantisation;
+# chatter on a quantised velocity would be a reversal every few cycles (hundreds a second)
+MAX_REVERSALS_PER_S = 25.0
 
 
 def friction_params(coulomb: float, mode: str = "observer") -> params.RigParams:
@@ -45,6 +48,8 @@ def test_a_minute_of_balance_with_friction_has_no_fault_and_no_limit_cycle(coulo
     late = s["second_half"]
     assert late["max_abs_theta_rad"] < THETA_BAND
     assert late["cart_peak_to_peak_m"] <= CART_PP[coulomb]
+    assert late["voltage_reversals_per_s"] < MAX_REVERSALS_PER_S
+    assert abs(s["final_x_m"]) < 0.002  # the observer brings the cart back to the centre
 
 
 def test_the_feedforward_alternative_balances_too():
@@ -52,6 +57,7 @@ def test_the_feedforward_alternative_balances_too():
     assert s["faults"] == [] and s["balanced"], s["reason"]
     assert s["second_half"]["max_abs_theta_rad"] < THETA_BAND
     assert s["second_half"]["cart_peak_to_peak_m"] <= CART_PP[0.5]
+    assert s["second_half"]["voltage_reversals_per_s"] < MAX_REVERSALS_PER_S
 
 
 def stuck_fault_after(p: params.RigParams, at: float) -> float | None:
