@@ -151,5 +151,5 @@ def test_a_frozen_design_keeps_its_friction_compensation(mode: str):
 
 
 def test_an_unknown_friction_mode_is_refused():
-    with pytest.raises(params.ParamsError, match="control.friction"):
+    with pytest.raises(params.ParamsError, match=r"control\.friction"):
         params.load("default", ["control.friction=grease"])
