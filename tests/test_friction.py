@@ -82,3 +82,19 @@ def test_on_a_frictionless_design_an_encoder_frozen_at_rest_is_found_too():
     for at in (3.5, 4.5):
         found = stuck_fault_after(params.load("default"), at)
         assert found is not None and found <= 0.35
+
+
+@pytest.mark.parametrize("coulomb, at", [(0.5, 4.5), (1.0, 7.3)])
+def test_an_encoder_frozen_at_rest_is_found_before_the_pendulum_has_gone_anywhere(coulomb: float, at: float):
+    """At rest a frozen encoder looks like the rig at rest, until the command would have moved the cart: found
+    then, while the real pendulum still leans less than 0.05 rad (the angle limit is 0.6)."""
+    import numpy as np
+
+    p = friction_params(coulomb)
+    res = run_sim(p, make_design(p), SimConfig(duration=at + 1.0, faults=[parse_fault(f"stuck-encoder:at={at}")]))
+    stuck = [f["t_s"] for f in res.summary["faults"] if "stuck" in f["reason"]]
+    assert stuck and stuck[0] - at < 1.0
+    tel = res.node.telemetry.array()
+    t = tel["t"] - tel["t"][0]
+    unseen = (t >= at) & (t <= stuck[0])
+    assert np.max(np.abs(tel["theta_true"][unseen])) < 0.05
