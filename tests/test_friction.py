@@ -12,6 +12,7 @@ import functools
 import math
 from typing import Any
 
+import numpy as np
 import pytest
 
 from firmware_sim.faults import parse_fault
@@ -88,8 +89,6 @@ def test_on_a_frictionless_design_an_encoder_frozen_at_rest_is_found_too():
 def test_an_encoder_frozen_at_rest_is_found_before_the_pendulum_has_gone_anywhere(coulomb: float, at: float):
     """At rest a frozen encoder looks like the rig at rest, until the command would have moved the cart: found
     then, while the real pendulum still leans less than 0.05 rad (the angle limit is 0.6)."""
-    import numpy as np
-
     p = friction_params(coulomb)
     res = run_sim(p, make_design(p), SimConfig(duration=at + 1.0, faults=[parse_fault(f"stuck-encoder:at={at}")]))
     stuck = [f["t_s"] for f in res.summary["faults"] if "stuck" in f["reason"]]
