@@ -7,11 +7,13 @@ import functools
 import json
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hil import params
 from hil.app.catch_region import catch, with_catch_region
 from hil.app.sim import SimConfig, run_sim
-from hil.control.catch import CatchRegion
+from hil.control.catch import CatchRegion, region_from_report, region_report
 from hil.control.controller import Controller, Mode, Supervision
 from hil.control.design import design_from_report, design_report
 from hil.node.rig_io import Reading
@@ -106,3 +108,28 @@ def test_the_design_says_when_the_driver_cannot_supply_a_catch():
     p = params.load("seed-000", ["driver.current_limit=4"])
     c = with_catch_region(p, cached_design("seed-000"), thetas=(0.0, 0.1, 0.2), rates=(-1.0, 0.0, 1.0), refine=0).catch
     assert c is not None and any("A > the driver's 4 A" in why for why in c.within_driver)
+
+
+# -- the region record, for any region -------------------------------------------------------------------------
+REGIONS = st.integers(min_value=1, max_value=8).flatmap(lambda n: st.tuples(
+    st.lists(st.floats(-5, 5), min_size=n, max_size=n), st.lists(st.floats(0, 5), min_size=n, max_size=n),
+    st.floats(0.1, 1.0))).map(lambda t: CatchRegion(
+        thetas=tuple(0.05 * k for k in range(len(t[0]))), lo=tuple(t[0]),
+        hi=tuple(a + w for a, w in zip(t[0], t[1])), margin=t[2]))
+
+
+@settings(max_examples=200, deadline=None)
+@given(REGIONS, st.floats(-0.5, 0.5), st.floats(-6, 6))
+def test_any_region_is_symmetric_shrinks_with_its_margin_and_survives_its_report(c: CatchRegion, th: float, w: float):
+    assert c.recovered(th, w) == c.recovered(-th, -w)
+    assert c.inside(th, w) == c.recovered(th / c.margin, w / c.margin)
+    assert region_from_report(json.loads(json.dumps(region_report(c)))) == c
+
+
+@pytest.mark.parametrize("change, words", [
+    ({"theta_rad": [0.1, 0.2]}, "ascend from 0"), ({"margin": 0.0}, "margin"), ({"theta_dot_lo_rad_s": [0.0]}, "one"),
+    ({"margin": "wide"}, "catch region")])
+def test_a_malformed_region_is_refused(change: dict, words: str):
+    rep = {**region_report(CatchRegion((0.0, 0.1), (-1.0, -1.0), (1.0, 0.5))), **change}
+    with pytest.raises(ValueError, match=words):
+        region_from_report(rep)

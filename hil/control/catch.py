@@ -39,6 +39,8 @@ class CatchRegion:
         th = self.thetas
         if theta > th[-1]:
             return False
+        if theta == 0:  # its own mirror image: both rates must be held
+            return abs(theta_dot) <= min(self.hi[0], -self.lo[0])
         k = next(i for i, v in enumerate(th) if v >= theta)
         if th[k] == theta or k == 0:
             return self.lo[k] <= theta_dot <= self.hi[k]
