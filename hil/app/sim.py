@@ -51,6 +51,7 @@ class SimConfig:
 
     duration: float = 5.0
     theta0: float = 0.2
+    theta_dot0: float = 0.0  # initial pendulum rate [rad/s]
     x0: float = 0.0
     rate: float = 1000.0
     lockstep: bool = True
@@ -183,6 +184,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     timed = _LockstepBus(rp, codec, rig_io, ctl_io, foreign, t0) if cfg.lockstep and not cfg.ideal_timing else None
     rig = Rig(rp, timed.rig_tx if timed is not None else rig_io, codec=codec, theta0=cfg.theta0, x0=cfg.x0,
               disturbance_std=cfg.disturbance, seed=cfg.seed, t0=t0, faults=cfg.faults, hold=cfg.hold)
+    rig.plant.s.theta_dot = cfg.theta_dot0
     if timed is not None:
         timed.attach(rig)
     ctl_side: Any = timed.ctl_tx if timed is not None else ctl_io
@@ -367,6 +369,14 @@ def frame_counts(node: ControlNode, rig: Rig) -> dict[str, Any]:
     }
 
 
+def _reversals_per_s(v: np.ndarray, t: np.ndarray) -> float | None:
+    """How often [1/s] the command ``v`` [V] changes sign (chatter), zeros skipped; None for no span."""
+    if t.size < 2 or t[-1] <= t[0]:
+        return None
+    s = np.sign(v[v != 0])
+    return float(np.count_nonzero(np.diff(s))) / float(t[-1] - t[0])
+
+
 def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: float, wall_seconds: float,
               rate: float) -> dict[str, Any]:
     """The run's summary (what ``hil sim --json`` prints)."""
@@ -384,6 +394,7 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
             err = tel[f"{name}_est"][bal] - tel[f"{name}_true"][bal]
             est_err[name] = float(np.sqrt(np.mean(err**2)))
     settle = settle_time(t, theta)
+    late = t >= t[-1] / 2 if t.size else np.zeros(0, dtype=bool)  # the second half: the cart has settled too
     t0 = tel["t"][0] if tel["t"].size else 0.0
     ctl = controller_outcome(node.ctl, t0)
     return {
@@ -392,6 +403,9 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
         "reason": ctl["reason"],
         "settle_time_s": settle,
         "max_abs_theta_rad": float(np.max(np.abs(theta))) if theta.size else math.nan,
+        "second_half": {"max_abs_theta_rad": float(np.max(np.abs(theta[late]))) if late.any() else None,
+                        "cart_peak_to_peak_m": float(np.ptp(x[late])) if late.any() else None,
+                        "voltage_reversals_per_s": _reversals_per_s(tel["voltage"][late], t[late])},
         "max_abs_x_m": float(np.max(np.abs(x))) if x.size else math.nan,
         "final_theta_rad": final_theta,
         "final_x_m": float(x[-1]) if x.size else math.nan,
