@@ -50,7 +50,8 @@ def test_a_minute_of_balance_with_friction_has_no_fault_and_no_limit_cycle(coulo
     assert late["max_abs_theta_rad"] < THETA_BAND
     assert late["cart_peak_to_peak_m"] <= CART_PP[coulomb]
     assert late["voltage_reversals_per_s"] < MAX_REVERSALS_PER_S
-    assert abs(s["final_x_m"]) < 0.002  # the observer brings the cart back to the centre
+    # the observer brings the cart back towards the centre (without it: 30-51 mm off; with the timed bus 2.3 mm)
+    assert abs(s["final_x_m"]) < 0.005
 
 
 def test_the_feedforward_alternative_balances_too():
