@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from hil.control.controller import Controller, Mode
+from hil.node.telemetry import RunStats
 
 SETTLE_BAND = math.radians(0.5)  # |theta| inside this [rad] counts as settled
 CLEAN_ENDS = ("", "end of run")  # reasons a run may stop for and still count as balanced
@@ -54,6 +55,49 @@ def settle_time(t: np.ndarray, theta: np.ndarray, band: float = SETTLE_BAND) -> 
     if last + 1 >= t.size:
         return None
     return float(t[last + 1])
+
+
+STOP_SIGNALS = ("SIGINT", "SIGTERM")
+
+
+def end_reason(stop: bool | str) -> str:
+    """The reason of a stop at the end of a run: the signal's name when ``stop`` is one (what a
+    ``should_stop()`` returned), else "end of run"."""
+    return stop if isinstance(stop, str) and stop else "end of run"
+
+
+def describe_end(summary: dict[str, Any], ctl: Controller, stats: RunStats, *, bus: str = "") -> str:
+    """How a run ended, in words: interrupted (by which signal), no frames from the rig (on ``bus``), which
+    fault, never caught and why, not settled, or balanced."""
+    parts = []
+    if ctl.reason in STOP_SIGNALS:
+        parts.append(f"interrupted by {ctl.reason} after {_span(stats):.3g} s")
+    if stats.rows_with_sample == 0:
+        where = f" on {bus}" if bus else ""
+        parts.append(f"no frames from the rig: no EncoderSample{where} in {_span(stats):.3g} s")
+        return "; ".join(parts)
+    sup = ctl.sup
+    if summary["balanced"]:
+        settle = summary.get("settle_time_s")
+        parts.append("balanced" + (f", settled after {settle:.3g} s" if settle is not None else ""))
+    elif summary["final_mode"] == "fault":
+        parts.append(f"safe stop: {summary['reason']}")
+    elif ctl.balance_start is None and not ctl.faults:
+        if stats.min_abs_theta_meas >= sup.catch_angle:
+            why = (f"|theta| never came inside the catch angle ({stats.min_abs_theta_meas:.3g} rad at the "
+                   f"closest, catch below {sup.catch_angle:g} rad)")
+        elif stats.min_abs_x_meas >= sup.x_max:
+            why = f"the cart never came inside the cart limit ({stats.min_abs_x_meas:.3g} m, limit {sup.x_max:g} m)"
+        else:
+            why = f"never inside the catch angle for the {sup.catch_dwell * 1e3:g} ms a catch needs"
+        parts.append(f"never caught: {why}")
+    else:
+        parts.append(why_not_balanced(summary, caught=ctl.balance_start is not None or ctl.recoveries > 0))
+    return "; ".join(parts)
+
+
+def _span(stats: RunStats) -> float:
+    return stats.t_last - stats.t_first if stats.rows else 0.0
 
 
 def controller_outcome(ctl: Controller, t0: float) -> dict[str, Any]:

@@ -23,17 +23,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import can
-import numpy as np
 
 from firmware_sim.faults import Fault
 from firmware_sim.rig import Rig, run_realtime
-from hil.app.outcome import controller_outcome, is_balanced, settle_time
-from hil.control.angles import wrap_angle
-from hil.control.controller import Controller, Mode, Supervision
+from hil.app.outcome import INTERRUPTED_ENDS, controller_outcome, describe_end, end_reason, is_balanced
+from hil.control.controller import Controller, Supervision
 from hil.control.design import Design
 from hil.node.control_node import ControlNode
 from hil.node.rig_io import DROPPED, RigInterface
-from hil.node.telemetry import percentiles_us
+from hil.node.telemetry import DEFAULT_WINDOW_S, Telemetry
 from hil.params import RigParams
 from hil.protocol import default_codec
 from hil.timing import LoopTiming, RealClock, SimClock, Tuning, run_fixed_rate, tuned
@@ -59,6 +57,8 @@ class SimConfig:
     hold: str = "off"  # the rig's simulated assistant (firmware_sim.rig.Rig)
     recover: bool = False  # the controller re-arms after stale data or a limit
     switch_interval: float | None = None  # real time: the GIL hand-off [s] (None: RIG_THREAD_SWITCH_INTERVAL_S)
+    telemetry: str | None = None  # the telemetry file, streamed as the run goes (None: only the window)
+    window_s: float = DEFAULT_WINDOW_S  # run time kept in memory for the plot [s]
 
 
 @dataclass
@@ -80,8 +80,11 @@ def _trace_writer(path: str | None, bus: BusOptions, now: Callable[[], float]) -
 
 
 def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
-            should_stop: Callable[[], bool] | None = None) -> SimResult:
-    """Run rig + controller for ``cfg.duration`` seconds; returns telemetry, counters and a summary."""
+            should_stop: Callable[[], bool | str] | None = None) -> SimResult:
+    """Run rig + controller for ``cfg.duration`` seconds; returns telemetry, counters and a summary.
+
+    ``should_stop()`` ends the run early when true; a string (a signal's name) is then the stop's reason.
+    """
     codec = default_codec()
     channel = f"hil-sim-{uuid.uuid4().hex[:12]}"
     clock = SimClock() if cfg.lockstep else RealClock(spin=cfg.spin)
@@ -94,11 +97,11 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     t0 = clock.now()
     rig = Rig(p, rig_io, codec=codec, theta0=cfg.theta0, x0=cfg.x0, disturbance_std=cfg.disturbance,
               seed=cfg.seed, t0=t0, faults=cfg.faults, hold=cfg.hold)
-    node = ControlNode(RigInterface(ctl_io, codec, p.encoders),
-                       Controller(design, Supervision.from_params(p), recover=cfg.recover))
     period = 1.0 / cfg.rate
-    truth = node.telemetry.truth
-    applied = node.telemetry.applied
+    telemetry = Telemetry.open(cfg.telemetry, period=period, window_s=cfg.window_s, truth=True)
+    node = ControlNode(RigInterface(ctl_io, codec, p.encoders),
+                       Controller(design, Supervision.from_params(p), recover=cfg.recover), telemetry=telemetry)
+    add_truth = telemetry.add_truth
     stop_requested = should_stop or (lambda: False)
     wall0 = time.perf_counter()
     try:
@@ -115,15 +118,16 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                     rig.poll(t)
                 node.cycle(t, period)
                 rig.poll(t)  # the command acts from now
-                truth.append(rig.plant.s.mech)
-                applied.append(rig.driver.output(rig.plant.s.at_stop))
+                add_truth(rig.plant.s.mech, rig.driver.output(rig.plant.s.at_stop))
                 if tap is not None:
                     while (m := tap.bus.recv(0)) is not None:
                         m.timestamp = t
                         logger.on_message_received(m)
                 return True
 
-            timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=t0, should_stop=stop_requested)
+            timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=t0, should_stop=stop_requested,
+                                    keep=False)
+            node.ctl.stop(end_reason(stop_requested()))
         else:
             # Real time, in one process: both threads on one core. The GIL lets only one run at a time
             # anyway; on one core a stall of the (virtual) CPU freezes rig and controller together,
@@ -135,15 +139,15 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             def cycle(k: int, t: float) -> bool:
                 node.cycle(clock.now(), period)
                 s = rig.plant.s
-                truth.append((s.theta, s.theta_dot, s.x, s.x_dot))
-                applied.append(rig.driver.output(s.at_stop))
+                add_truth((s.theta, s.theta_dot, s.x, s.x_dot), rig.driver.output(s.at_stop))
                 return True
 
             try:
                 # the rig thread inherits the pinning
                 with tuned(pin), rig_in_thread(rig, clock, node, switch_interval=cfg.switch_interval):
                     timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=clock.now() + 0.01,
-                                            should_stop=stop_requested)
+                                            should_stop=stop_requested, keep=False)
+                    node.ctl.stop(end_reason(stop_requested()))
             finally:
                 if notifier is not None:
                     notifier.stop()
@@ -151,6 +155,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             node.safe_stop(clock.now(), "end of run")
             rig.poll(clock.now())
     finally:
+        telemetry.close()
         if logger is not None:
             # what the tap still holds: in lock-step everything since the last cycle, in real time what
             # came after the notifier's last read (a safe-stop frame at the very end)
@@ -218,35 +223,23 @@ def frame_counts(node: ControlNode, rig: Rig) -> dict[str, Any]:
 
 def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: float, wall_seconds: float,
               rate: float) -> dict[str, Any]:
-    """The run's summary (what ``hil sim --json`` prints)."""
-    tel = node.telemetry.array()
-    t = tel["t"] - (tel["t"][0] if tel["t"].size else 0.0)
-    has_truth = "theta_true" in tel
-    theta = np.array([wrap_angle(v) for v in tel["theta_true"]]) if has_truth else tel["theta_est"]
-    x = tel["x_true"] if has_truth else tel["x_est"]
-    final_theta = float(theta[-1]) if theta.size else math.nan
-    compute = tel["t_read"] + tel["t_estimate"] + tel["t_control"] + tel["t_write"]
-    bal = tel["mode"] == int(Mode.BALANCING)
-    est_err: dict[str, float] = {}
-    if has_truth and bal.any():
-        for name in ("theta", "theta_dot", "x", "x_dot"):
-            err = tel[f"{name}_est"][bal] - tel[f"{name}_true"][bal]
-            est_err[name] = float(np.sqrt(np.mean(err**2)))
-    settle = settle_time(t, theta)
-    t0 = tel["t"][0] if tel["t"].size else 0.0
-    ctl = controller_outcome(node.ctl, t0)
-    return {
-        "balanced": is_balanced(node.ctl, final_theta, end_stop_impacts=rig.plant.s.impacts),
+    """The run's summary (what ``hil sim --json`` prints), from the telemetry's running statistics: every
+    figure covers the whole run, however long (the angle and position are the rig's truth)."""
+    st = node.telemetry.stats
+    ctl = controller_outcome(node.ctl, st.t_first if st.rows else 0.0)
+    impacts = rig.plant.s.impacts
+    summary = {
+        "balanced": is_balanced(node.ctl, st.final_theta, end_stop_impacts=impacts, clean_ends=INTERRUPTED_ENDS),
         "final_mode": ctl["final_mode"],
         "reason": ctl["reason"],
-        "settle_time_s": settle,
-        "max_abs_theta_rad": float(np.max(np.abs(theta))) if theta.size else math.nan,
-        "max_abs_x_m": float(np.max(np.abs(x))) if x.size else math.nan,
-        "final_theta_rad": final_theta,
-        "final_x_m": float(x[-1]) if x.size else math.nan,
-        "max_abs_voltage_v": float(np.max(np.abs(tel["voltage"]))) if tel["voltage"].size else 0.0,
+        "settle_time_s": st.settle_time(),
+        "max_abs_theta_rad": st.max_abs_theta,
+        "max_abs_x_m": st.max_abs_x,
+        "final_theta_rad": st.final_theta,
+        "final_x_m": st.final_x,
+        "max_abs_voltage_v": st.max_abs_voltage,
         "voltage_limit_v": node.ctl.sup.v_limit,
-        "end_stop_impacts": rig.plant.s.impacts,
+        "end_stop_impacts": impacts,
         "faults": ctl["faults"],
         "recoveries": ctl["recoveries"],
         "host_stalls": {"count": len(rig.stalls), "max_s": max(rig.stalls, default=0.0)},
@@ -255,9 +248,11 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
         "deadline_misses": timing.misses,
         "skipped_cycles": timing.skipped,
         "frames": frame_counts(node, rig),
-        "compute_us": percentiles_us(compute),
-        "estimate_rms_error": est_err,
+        "compute_us": st.compute.percentiles_us(),
+        "estimate_rms_error": st.estimate_rms_error(),
         "sim_seconds": sim_seconds,
         "wall_seconds": wall_seconds,
         "realtime_factor": sim_seconds / wall_seconds if wall_seconds > 0 else math.inf,
     }
+    summary["outcome"] = describe_end(summary, node.ctl, st)
+    return summary

@@ -65,12 +65,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
     stop_reason = install_stop_signals()
     cfg = SimConfig(duration=args.duration, theta0=args.theta0, x0=args.x0, rate=rate, lockstep=args.lockstep,
                     seed=args.seed, disturbance=args.disturbance, trace=args.trace, faults=faults,
-                    hold=args.hold, recover=args.recover)
-    result = run_sim(p, d, cfg, should_stop=lambda: bool(stop_reason))
+                    hold=args.hold, recover=args.recover, telemetry=args.telemetry)
+    result = run_sim(p, d, cfg, should_stop=lambda: stop_reason[0] if stop_reason else False)
     if stop_reason:
         result.summary["interrupted_by"] = stop_reason[0]
-    if args.telemetry:
-        result.node.telemetry.write_csv(args.telemetry)
     if args.plot:
         from hil.app.plot import plot_run
 

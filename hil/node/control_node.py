@@ -22,10 +22,12 @@ class ControlNode:
     """One controller on one bus; ``cycle(t, dt)`` is a whole control period's work."""
 
     def __init__(self, rig: RigInterface, controller: Controller, *, heartbeat_period: float = 0.1,
-                 timer: Callable[[], float] = time.perf_counter, record: bool = True) -> None:
+                 timer: Callable[[], float] = time.perf_counter, record: bool = True,
+                 telemetry: Telemetry | None = None) -> None:
         self.rig = rig
         self.ctl = controller
-        self.telemetry = Telemetry()
+        # default: the last DEFAULT_WINDOW_S of the loop in memory, no file
+        self.telemetry = telemetry if telemetry is not None else Telemetry.open(None, period=controller.design.dt)
         self.heartbeat_period = heartbeat_period
         self._next_heartbeat: float | None = None
         self._hb_counter = 0

@@ -1,60 +1,254 @@
-"""Per-cycle telemetry of the controller, its summary statistics, and the telemetry file format.
+"""Per-cycle telemetry of the controller: a bounded window in memory, running statistics over the whole
+run, and the telemetry file, streamed as the run goes.
 
 A record per cycle: time, mode, measured theta and x, the estimate, the command, the sample's age
-at use and the compute time of each stage (read, estimate, control, write). The file is CSV with a
-header, so any tool reads it back; ``hil plot`` does.
+at use and the compute time of each stage (read, estimate, control, write); ``hil sim`` adds the rig's
+true state and the applied voltage. Memory stays flat however long the run: only the last
+``window`` rows are kept (enough for a plot), and every summary figure comes from :class:`RunStats`,
+updated row by row. The file is CSV with a header, so any tool reads it back; ``hil plot`` does. Rows
+are written as they complete and the file is flushed at least every :data:`FLUSH_PERIOD_S` of run time:
+a crash loses at most the last second.
 """
 
 from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass, field
+from collections import deque
 from pathlib import Path
+from typing import IO
 
 import numpy as np
+
+from hil.control.angles import wrap_angle
+from hil.control.controller import Mode
 
 COLUMNS = (
     "t", "mode", "theta_meas", "x_meas", "theta_est", "theta_dot_est", "x_est", "x_dot_est",
     "voltage", "enable", "sample_counter", "sample_age", "t_read", "t_estimate", "t_control", "t_write",
 )
 TRUTH_COLUMNS = ("theta_true", "theta_dot_true", "x_true", "x_dot_true")
+APPLIED_COLUMN = "applied_voltage"  # the voltage the (simulated) driver applies [V]
+SIM_COLUMNS = (*COLUMNS, *TRUTH_COLUMNS, APPLIED_COLUMN)
+
+DEFAULT_WINDOW_S = 30.0  # run time kept in memory for the plot [s]
+FLUSH_PERIOD_S = 1.0  # the telemetry file is flushed at least this often, in run time [s]
+
+_BALANCING = int(Mode.BALANCING)
+_SETTLE_BAND = math.radians(0.5)  # as hil.app.outcome.SETTLE_BAND (the node layer sits below app)
 
 
-@dataclass
+class LogHistogram:
+    """Counts of positive values [s] in log-spaced bins (``per_decade`` a decade from ``lo`` to ``hi``):
+    percentiles of any number of samples in fixed memory, within half a bin (about 0.6 % at 200 a
+    decade); values outside the range fall in the end bins, whose exact extremes are kept."""
+
+    def __init__(self, lo: float = 1e-8, hi: float = 100.0, per_decade: int = 200) -> None:
+        self.lo, self.per_decade = lo, per_decade
+        self._log_lo = math.log10(lo)
+        self.counts = [0] * (round(math.log10(hi / lo) * per_decade) + 1)
+        self.n = 0
+        self.min = math.inf
+        self.max = -math.inf
+
+    def add(self, v: float) -> None:
+        """Count ``v`` (NaN is ignored)."""
+        if v != v:  # NaN
+            return
+        self.n += 1
+        if v < self.min:
+            self.min = v
+        if v > self.max:
+            self.max = v
+        i = int((math.log10(v) - self._log_lo) * self.per_decade) if v > self.lo else 0
+        self.counts[min(i, len(self.counts) - 1)] += 1
+
+    def percentile(self, q: float) -> float:
+        """The ``q`` th percentile (0-100) of the values counted: the centre of its bin, clamped to the
+        smallest and largest value seen; NaN if none."""
+        if self.n == 0:
+            return math.nan
+        rank = max(1, math.ceil(q / 100.0 * self.n))
+        i = int(np.searchsorted(np.cumsum(self.counts), rank))
+        centre = 10 ** (self._log_lo + (i + 0.5) / self.per_decade)
+        return float(min(max(centre, self.min), self.max))
+
+    def percentiles_us(self) -> dict[str, float]:
+        """p50, p90, p99, p99.9 and max, in microseconds (NaN if empty), as :func:`percentiles_us`."""
+        out = {f"p{q:g}": self.percentile(q) * 1e6 for q in (50, 90, 99, 99.9)}
+        out["max"] = self.max * 1e6 if self.n else math.nan
+        return out
+
+
+class RunStats:
+    """Every summary figure of a run, updated one telemetry row at a time (fixed memory).
+
+    The angle and position judged are the truth where rows carry it (``hil sim``) and the estimate
+    otherwise (``hil run``).
+    """
+
+    def __init__(self, *, truth: bool) -> None:
+        self.truth = truth
+        self.rows = 0
+        self.rows_with_sample = 0  # rows whose cycle had an encoder sample
+        self.t_first = math.nan
+        self.t_last = math.nan
+        self.max_abs_theta = math.nan
+        self.max_abs_x = math.nan
+        self.final_theta = math.nan
+        self.final_x = math.nan
+        self.max_abs_voltage = math.nan
+        self.min_abs_theta_meas = math.inf  # closest the measured angle came to upright [rad] (the catch test)
+        self.min_abs_x_meas = math.inf  # and the measured cart position to the centre [m]
+        self.settled_since: float | None = None  # time [s] since which |theta| stayed inside the band
+        self.compute = LogHistogram()
+        self.sample_age = LogHistogram()
+        self.balancing_rows = 0
+        self._err_sq = [0.0, 0.0, 0.0, 0.0]  # squared estimate errors while balancing (theta, theta_dot, x, x_dot)
+
+    def add(self, row: tuple) -> None:
+        """One complete row (:data:`COLUMNS`, then :data:`TRUTH_COLUMNS` and the applied voltage with truth)."""
+        t = row[0]
+        if self.rows == 0:
+            self.t_first = t
+            self.max_abs_theta = self.max_abs_x = self.max_abs_voltage = 0.0
+        self.rows += 1
+        self.t_last = t
+        if row[10] >= 0:
+            self.rows_with_sample += 1
+            if abs(row[2]) < self.min_abs_theta_meas:
+                self.min_abs_theta_meas = abs(row[2])
+            if abs(row[3]) < self.min_abs_x_meas:
+                self.min_abs_x_meas = abs(row[3])
+        if self.truth:
+            theta, x = wrap_angle(row[16]), row[18]
+        else:
+            theta, x = row[4], row[6]
+        self.final_theta, self.final_x = theta, x
+        a = abs(theta)
+        if a > self.max_abs_theta:
+            self.max_abs_theta = a
+        if abs(x) > self.max_abs_x:
+            self.max_abs_x = abs(x)
+        if abs(row[8]) > self.max_abs_voltage:
+            self.max_abs_voltage = abs(row[8])
+        if a >= _SETTLE_BAND:
+            self.settled_since = None
+        elif self.settled_since is None:
+            self.settled_since = t
+        self.compute.add(row[12] + row[13] + row[14] + row[15])
+        self.sample_age.add(row[11])
+        if self.truth and row[1] == _BALANCING:
+            self.balancing_rows += 1
+            e = self._err_sq
+            for i in range(4):
+                d = row[4 + i] - row[16 + i]
+                e[i] += d * d
+
+    def settle_time(self) -> float | None:
+        """From the first row until |theta| stays below the settle band to the end [s]; None if it never
+        does (or the last row is outside it)."""
+        return None if self.settled_since is None else self.settled_since - self.t_first
+
+    def estimate_rms_error(self) -> dict[str, float]:
+        """RMS of estimate minus truth while balancing, per state (rad, rad/s, m, m/s); empty without."""
+        if not self.truth or self.balancing_rows == 0:
+            return {}
+        names = ("theta", "theta_dot", "x", "x_dot")
+        return {n: math.sqrt(s / self.balancing_rows) for n, s in zip(names, self._err_sq)}
+
+
 class Telemetry:
-    """Rows appended per cycle (plain tuples, cheap on the hot path); arrays on demand."""
+    """Rows appended per cycle (plain tuples, cheap on the hot path); the last ``window`` rows kept,
+    :class:`RunStats` over all of them, and each row streamed to ``sink`` (a text file) once complete.
 
-    rows: list[tuple] = field(default_factory=list)
-    truth: list[tuple[float, float, float, float]] = field(default_factory=list)
-    applied: list[float] = field(default_factory=list)  # the voltage the (simulated) driver applies [V]
+    A row is complete when the next one starts (``hil sim`` adds the truth to the last row in between,
+    :meth:`add_truth`) or at :meth:`close`.
+    """
+
+    def __init__(self, window: int | None = None, *, truth: bool = False, sink: IO[str] | None = None) -> None:
+        self.columns = SIM_COLUMNS if truth else COLUMNS
+        self.window: deque[tuple] = deque(maxlen=window)
+        self.stats = RunStats(truth=truth)
+        self.sink = sink
+        self._fmt = ",".join(["%.9g"] * len(self.columns)) + "\n"
+        self._next_flush = -math.inf
+        self._open = False  # the last row is not yet retired
+        if sink is not None:
+            sink.write(",".join(self.columns) + "\n")
+
+    @classmethod
+    def open(cls, path: str | Path | None, *, period: float, window_s: float = DEFAULT_WINDOW_S,
+             truth: bool = False) -> Telemetry:
+        """Telemetry of a loop of ``period`` [s] keeping ``window_s`` [s], streaming to ``path`` if given."""
+        sink = open(path, "w", newline="", encoding="utf-8") if path else None  # noqa: SIM115 (closed in close)
+        return cls(window=max(1, math.ceil(window_s / period)), truth=truth, sink=sink)
+
+    @property
+    def rows(self) -> deque[tuple]:
+        """The rows in the window, oldest first."""
+        return self.window
+
+    @property
+    def count(self) -> int:
+        """Rows appended over the whole run."""
+        return self.stats.rows + self._open
 
     def append(self, row: tuple) -> None:
         """One cycle's row, in :data:`COLUMNS` order."""
-        self.rows.append(row)
+        if self._open:
+            self._retire(self.window[-1])
+        self.window.append(row)
+        self._open = True
+
+    def add_truth(self, truth: tuple[float, float, float, float], applied: float) -> None:
+        """The rig's true state (theta [rad], theta_dot [rad/s], x [m], x_dot [m/s]) and applied voltage [V]
+        at the last row (``hil sim``)."""
+        self.window[-1] = (*self.window[-1], *truth, applied)
+
+    def _retire(self, row: tuple) -> None:
+        if len(row) < len(self.columns):  # a row whose truth never came: NaN there
+            row = (*row, *([math.nan] * (len(self.columns) - len(row))))
+        self.stats.add(row)
+        sink = self.sink
+        if sink is not None:
+            sink.write(self._fmt % row)
+            if row[0] >= self._next_flush:
+                sink.flush()
+                self._next_flush = row[0] + FLUSH_PERIOD_S
+
+    def close(self) -> None:
+        """Retire the last row and close the file (idempotent)."""
+        if self._open:
+            self._retire(self.window[-1])
+            self._open = False
+        if self.sink is not None:
+            self.sink.close()
+            self.sink = None
+
+    @property
+    def truth(self) -> list[tuple[float, ...]]:
+        """The window's true states (theta, theta_dot, x, x_dot), oldest first (``hil sim``)."""
+        return [r[16:20] for r in self.window if len(r) > 16]
 
     def array(self) -> dict[str, np.ndarray]:
-        """Column name -> array (truth columns too when recorded)."""
-        if not self.rows:
-            return {c: np.zeros(0) for c in COLUMNS}
-        data = np.asarray(self.rows, dtype=float)
-        out = {c: data[:, i] for i, c in enumerate(COLUMNS)}
-        if len(self.truth) == len(self.rows):
-            tr = np.asarray(self.truth, dtype=float)
-            out.update({c: tr[:, i] for i, c in enumerate(TRUTH_COLUMNS)})
-        if len(self.applied) == len(self.rows):
-            out["applied_voltage"] = np.asarray(self.applied, dtype=float)
-        return out
+        """Column name -> array over the window (truth columns too when recorded)."""
+        n = len(self.columns)
+        rows = [r if len(r) == n else (*r[:len(COLUMNS)], *([math.nan] * (n - len(COLUMNS)))) for r in self.window]
+        if not rows:
+            return {c: np.zeros(0) for c in self.columns}
+        data = np.asarray(rows, dtype=float)
+        return {c: data[:, i] for i, c in enumerate(self.columns)}
 
     def write_csv(self, path: str | Path) -> None:
-        """Write the telemetry file (CSV with header)."""
+        """Write the window as a telemetry file (CSV with header)."""
         cols = self.array()
         names = list(cols)
         with open(path, "w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh)
             w.writerow(names)
-            for i in range(len(self.rows)):
-                w.writerow([f"{cols[n][i]:.9g}" for n in names])
+            for i in range(len(cols["t"])):
+                w.writerow([f"{cols[k][i]:.9g}" for k in names])
 
 
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:

@@ -27,11 +27,12 @@ class LoopTiming:
     compute: list[float] = field(default_factory=list)
     misses: int = 0
     skipped: int = 0
+    count: int = 0  # cycles run, also when the per-cycle lists are not kept
 
     @property
     def cycles(self) -> int:
         """Cycles run."""
-        return len(self.scheduled)
+        return max(self.count, len(self.scheduled))
 
     def lateness(self) -> list[float]:
         """Actual minus scheduled start of each cycle [s]."""
@@ -50,6 +51,7 @@ def run_fixed_rate(
     cpu_time: Callable[[], float] = time.perf_counter,
     phase: Callable[[int, float], float] | None = None,
     prealloc: bool = False,
+    keep: bool = True,
 ) -> LoopTiming:
     """Run ``cycle(k, t_scheduled) -> keep_going`` every ``period`` [s] on absolute deadlines.
 
@@ -59,13 +61,14 @@ def run_fixed_rate(
 
     ``phase(k, t_scheduled) -> shift`` [s], called after each cycle, moves all later deadlines by
     ``shift`` (the caller bounds it). ``prealloc`` reserves the timing lists up front (no list growth
-    on the hot path; needs ``cycles`` or ``duration``).
+    on the hot path; needs ``cycles`` or ``duration``). ``keep=False`` keeps only the counts, not the
+    per-cycle lists (memory stays flat over runs of hours).
     """
     if not period > 0:
         raise ValueError("period must be > 0")
     n_max = cycles if cycles is not None else (math.ceil(duration / period) if duration is not None else None)
     timing = LoopTiming(capacity=n_max or 0, period=period)
-    pre = bool(prealloc and n_max)
+    pre = bool(prealloc and n_max and keep)
     if pre:  # written by index, trimmed at the end: no list growth inside the loop
         timing.scheduled, timing.started, timing.compute = [0.0] * n_max, [0.0] * n_max, [0.0] * n_max
     scheduled, started, compute = timing.scheduled, timing.started, timing.compute
@@ -84,7 +87,7 @@ def run_fixed_rate(
             c1 = cpu_time()
             if pre:
                 scheduled[n], started[n], compute[n] = deadline, now, c1 - c0
-            else:
+            elif keep:
                 scheduled.append(deadline)
                 started.append(now)
                 compute.append(c1 - c0)
@@ -105,6 +108,7 @@ def run_fixed_rate(
             if not keep_going:
                 break
     finally:
+        timing.count = n
         if pre:
             del scheduled[n:], started[n:], compute[n:]
     return timing
