@@ -2,19 +2,21 @@
 
 from __future__ import annotations
 
+import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import IO, Any
 
 import can
 
-from hil.app.outcome import INTERRUPTED_ENDS, controller_outcome, is_balanced
+from hil.app.outcome import INTERRUPTED_ENDS, controller_outcome, describe_end, end_reason, is_balanced
 from hil.control.controller import Controller, Mode, Supervision
 from hil.control.design import Design
 from hil.node.control_node import ControlNode
 from hil.node.rig_io import RigInterface
-from hil.node.telemetry import percentiles_us
+from hil.node.telemetry import DEFAULT_WINDOW_S, RunStats, Telemetry
 from hil.params import RigParams
 from hil.protocol import controller_ids, default_codec
 from hil.timing import LoopTiming, Tuning, phase_lock, run_fixed_rate, tuned
@@ -24,8 +26,8 @@ from hil.transport import BusOptions, open_frame_io
 @dataclass(frozen=True)
 class RunOptions:
     """How ``hil run`` runs: the bus, how long [s] (None: until stopped), a CAN trace file, whether to
-    re-arm after stale data or a limit, the loop's tuning, and the phase lead after each encoder frame [s]
-    (None: free-running deadlines)."""
+    re-arm after stale data or a limit, the loop's tuning, the phase lead after each encoder frame [s]
+    (None: free-running deadlines), the telemetry file and window, and whether to print the waiting line."""
 
     bus: BusOptions
     duration: float | None = None
@@ -33,20 +35,32 @@ class RunOptions:
     recover: bool = False
     tuning: Tuning = field(default_factory=Tuning)
     lead: float | None = 100e-6
+    telemetry: str | None = None  # the telemetry file, streamed as the run goes
+    window_s: float = DEFAULT_WINDOW_S  # run time kept in memory for the plot [s]
+    status: bool = False  # a waiting-for-the-rig line on stderr while no encoder sample has come
 
 
-def run_summary(node: ControlNode, timing: LoopTiming, wall: float) -> dict[str, Any]:
-    """Summary of a run against a bus (no truth: the estimate stands in for it)."""
+def run_summary(node: ControlNode, timing: LoopTiming, wall: float, *, bus: str = "") -> dict[str, Any]:
+    """Summary of a run against a bus (no truth: the estimate stands in for it), from the telemetry's
+    running statistics (the whole run, however long); the angle and position fields are None when no
+    encoder sample came (``bus`` names where none came from)."""
     ctl = node.ctl
-    tel = node.telemetry.array()
-    compute = tel["t_read"] + tel["t_estimate"] + tel["t_control"] + tel["t_write"]
-    theta = ctl.estimator.state[0]
-    return {
-        "balanced": is_balanced(ctl, theta, clean_ends=INTERRUPTED_ENDS),
-        **controller_outcome(ctl, tel["t"][0] if tel["t"].size else 0.0),
-        "final_theta_rad": theta,
-        "final_x_m": ctl.estimator.state[2],
-        "max_abs_voltage_v": float(abs(tel["voltage"]).max()) if tel["voltage"].size else 0.0,
+    st = node.telemetry.stats
+    seen = st.rows_with_sample > 0
+
+    def data(v: float) -> float | None:
+        return v if seen else None
+
+    summary = {
+        "balanced": is_balanced(ctl, st.final_theta, clean_ends=INTERRUPTED_ENDS) if seen else False,
+        **controller_outcome(ctl, st.t_first if st.rows else 0.0),
+        "settle_time_s": st.settle_time() if seen else None,
+        "max_abs_theta_rad": data(st.max_abs_theta),
+        "max_abs_x_m": data(st.max_abs_x),
+        "final_theta_rad": data(st.final_theta),
+        "final_x_m": data(st.final_x),
+        "max_abs_voltage_v": st.max_abs_voltage if st.rows else None,
+        "voltage_limit_v": ctl.sup.v_limit,
         "cycles": timing.cycles,
         "deadline_misses": timing.misses,
         "skipped_cycles": timing.skipped,
@@ -57,37 +71,88 @@ def run_summary(node: ControlNode, timing: LoopTiming, wall: float) -> dict[str,
                    "samples_refused": {"innovation_gate": ctl.gated, "implausible": ctl.gate.rejected}},
         "bus_state": node.rig.io.state(),
         "last_bus_error": node.rig.io.last_error,
-        "compute_us": percentiles_us(compute),
-        "sample_age_us": percentiles_us(tel["sample_age"]),
+        "compute_us": st.compute.percentiles_us(),
+        "sample_age_us": st.sample_age.percentiles_us(),
         "wall_seconds": wall,
     }
+    summary["outcome"] = describe_end(summary, ctl, st, bus=bus)
+    return summary
+
+
+class WaitingLine:
+    """While no encoder sample has come, a line on ``stream`` after ``first`` [s] ("waiting for the rig on
+    IFACE/CHANNEL (no EncoderSample yet)...") and a status every ``every`` [s]; one line when the rig
+    appears after it was waited for."""
+
+    def __init__(self, where: str, stream: IO[str], *, first: float = 1.0, every: float = 5.0) -> None:
+        self.where, self.stream, self.first, self.every = where, stream, first, every
+        self.t0: float | None = None
+        self.next = math.inf
+        self.waited = False
+        self.done = False
+
+    def update(self, t: float, stats: RunStats) -> None:
+        """Called each cycle at time ``t`` [s] with the telemetry's statistics."""
+        if self.done:
+            return
+        if self.t0 is None:
+            self.t0, self.next = t, t + self.first
+        if stats.rows_with_sample:
+            self.done = True
+            if self.waited:
+                self._say(f"rig on {self.where}: first EncoderSample after {t - self.t0:.1f} s")
+            return
+        if t >= self.next:
+            self._say(f"waiting for the rig on {self.where} (no EncoderSample yet)..." if not self.waited else
+                      f"still waiting for the rig on {self.where}: no EncoderSample in {t - self.t0:.0f} s")
+            self.waited = True
+            self.next = t + self.every
+
+    def _say(self, line: str) -> None:
+        print(f"hil run: {line}", file=self.stream, flush=True)
+
+
+def bus_name(bus: BusOptions) -> str:
+    """INTERFACE/CHANNEL of a bus, as a user gave them."""
+    return f"{bus.interface or '(config)'}/{bus.channel or '(config)'}"
 
 
 def run_controller(p: RigParams, design: Design, opts: RunOptions, *,
-                   should_stop: Callable[[], bool]) -> tuple[dict[str, Any], ControlNode]:
-    """Open the bus, run the control loop until the duration, a fault or ``should_stop``; always safe-stop."""
+                   should_stop: Callable[[], bool | str]) -> tuple[dict[str, Any], ControlNode]:
+    """Open the bus, run the control loop until the duration, a fault or ``should_stop``; always safe-stop
+    (with the signal's name as the reason when ``should_stop()`` returns one)."""
     codec = default_codec()
     clock = opts.tuning.clock()
     logger = can.Logger(opts.trace) if opts.trace else None
     io = open_frame_io(opts.bus, clock.now, accept=controller_ids(codec), backend_stamps=True, listener=logger)
     ctl = Controller(design, Supervision.from_params(p), recover=opts.recover)
-    node = ControlNode(RigInterface(io, codec, p.encoders), ctl)
     period = design.dt
+    telemetry = Telemetry.open(opts.telemetry, period=period, window_s=opts.window_s)
+    node = ControlNode(RigInterface(io, codec, p.encoders), ctl, telemetry=telemetry)
+    where = bus_name(opts.bus)
+    waiting = WaitingLine(where, sys.stderr) if opts.status else None
+    stats = telemetry.stats
     wall0 = time.perf_counter()
 
     def cycle(k: int, t: float) -> bool:
-        mode = node.cycle(clock.now(), period)
+        now = clock.now()
+        mode = node.cycle(now, period)
+        if waiting is not None:
+            waiting.update(now, stats)
         return mode != Mode.FAULT or (ctl.recover and ctl.fault_kind in ("stale", "limit"))
 
     timing = LoopTiming(capacity=0, period=period)
+    reason = "end of run"
     try:
         lock = None if opts.lead is None else phase_lock(lambda: node.rig.last_sample_time, period, opts.lead)
         with tuned(opts.tuning):
             timing = run_fixed_rate(clock, period, cycle, duration=opts.duration, should_stop=should_stop,
-                                    phase=lock, prealloc=opts.tuning.prealloc)
+                                    phase=lock, prealloc=opts.tuning.prealloc, keep=False)
+        reason = end_reason(should_stop())
     finally:
-        node.safe_stop(clock.now(), "end of run")
+        node.safe_stop(clock.now(), reason)
+        telemetry.close()
         if logger is not None:
             logger.stop()
         io.shutdown()
-    return run_summary(node, timing, time.perf_counter() - wall0), node
+    return run_summary(node, timing, time.perf_counter() - wall0, bus=where), node

@@ -9,7 +9,42 @@ from typing import Any
 
 from hil.cli.args import EXIT_OK, add_params_arguments, check_loop_rate, dumps_json, floats, params_from_args, positive
 from hil.errors import HilError
-from hil.params import INPUT_KINDS, RigParams
+from hil.params import INPUT_KINDS, RigParams, to_dict
+
+# the parameter sections a design is made from (the model, the noise figures, Q, R, rate and input)
+DESIGN_SECTIONS = ("cartpole", "drive", "encoders", "estimator", "control")
+
+
+def design_params(p: RigParams) -> dict[str, dict[str, Any]]:
+    """The parameters a design of ``p`` depends on, as plain data (stored in ``hil design --json``)."""
+    d = to_dict(p)
+    return json.loads(json.dumps({s: d[s] for s in DESIGN_SECTIONS}))  # tuples as lists, as read back
+
+
+def check_frozen_design(args: argparse.Namespace, rep: dict[str, Any], p: RigParams) -> None:
+    """:class:`HilError` when ``--design`` meets options it would ignore (``--q``, ``--r``, ``--set control.*``)
+    or was made for other parameters than ``--params``/``--set`` give."""
+    ignored = [o for o, v in (("--q", args.q), ("--r", args.r)) if v is not None]
+    ignored += [f"--set {o}" for o in getattr(args, "overrides", ()) if o.strip().startswith("control.")]
+    if ignored:
+        raise HilError(f"{', '.join(ignored)} would be ignored: --design {args.design} has its own gains; drop "
+                       "the option, or make a new design with it (hil design ... --json > FILE.json)")
+    stored = rep.get("design_params")
+    if not isinstance(stored, dict):
+        raise HilError(f"design {args.design} does not say which parameters it was made for: make it again "
+                       "with hil design --params ... --json")
+    now = design_params(p)
+    diff = [f"{s}.{k}" for s in DESIGN_SECTIONS for k in now[s] if stored.get(s, {}).get(k) != now[s][k]]
+    if diff:
+        shown = ", ".join(f"{k} = {_value(stored, k)} there, {_value(now, k)} here" for k in diff[:3])
+        more = f" and {len(diff) - 3} more" if len(diff) > 3 else ""
+        raise HilError(f"design {args.design} was made for other parameters than --params {p.name}: {shown}{more}; "
+                       f"make a new design with the same --params/--set (hil design ... --json > FILE.json)")
+
+
+def _value(d: dict[str, Any], key: str) -> Any:
+    section, name = key.split(".", 1)
+    return d.get(section, {}).get(name)
 
 
 def add_design_arguments(p: argparse.ArgumentParser, *, frozen: bool = False) -> None:
@@ -30,13 +65,17 @@ def design_from_args(args: argparse.Namespace, p: RigParams, kind: str | None = 
     if getattr(args, "design", None):
         try:
             with open(args.design, encoding="utf-8") as fh:
-                d = design_from_report(json.load(fh))
-        except (OSError, json.JSONDecodeError) as err:
+                rep = json.load(fh)
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as err:
             raise HilError(f"cannot read design {args.design}: {err}") from None
+        if not isinstance(rep, dict):
+            raise HilError(f"cannot read design {args.design}: not a design report (a JSON object)")
+        d = design_from_report(rep)
         if kind and d.model.input != kind:
             raise HilError(f"design {args.design} is for {d.model.input} input; this needs {kind}")
         if args.rate and abs(1.0 / d.dt - args.rate) > 1e-9:
             raise HilError(f"design {args.design} is for {1.0 / d.dt:g} Hz, not --rate {args.rate:g}")
+        check_frozen_design(args, rep, p)
         return d
     if args.rate is not None:
         check_loop_rate(args.rate, "--rate")
@@ -71,6 +110,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     tfs = {k: tf_coefficients(v) for k, v in transfer_functions(d.model).items()}
     rep["transfer_functions"] = tfs
     rep["params"] = p.name
+    rep["design_params"] = design_params(p)
     if args.json:
         print(dumps_json(rep))
         return EXIT_OK

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 from hil.cli.args import (
@@ -31,8 +32,9 @@ def register(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--duration", type=positive, default=None, help="seconds to run (default: until SIGINT)")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     r.add_argument("--trace", metavar="FILE", help="CAN trace (python-can logger; suffix .log/.asc/.blf)")
-    r.add_argument("--telemetry", metavar="FILE.csv", help="per-cycle telemetry file")
-    r.add_argument("--plot", metavar="FILE.png", help="plot the run")
+    r.add_argument("--telemetry", metavar="FILE.csv", help="per-cycle telemetry file, written as the run goes")
+    r.add_argument("--plot", metavar="FILE.png", help="plot the run (the last 30 s)")
+    r.add_argument("--quiet", action="store_true", help="no waiting-for-the-rig line on stderr")
     add_tuning_arguments(r)
     r.add_argument("--recover", action="store_true",
                    help="after stale encoder data or a limit, safe-stop and wait: catch again when fresh data "
@@ -47,8 +49,10 @@ def run_options_from_args(args: argparse.Namespace) -> Any:
     from hil.app.run import RunOptions
 
     lead = None if args.lead_us is None or args.lead_us < 0 else args.lead_us * 1e-6
+    status = not getattr(args, "quiet", False) and sys.stderr.isatty()
     return RunOptions(bus=bus_options_from_args(args), duration=args.duration, trace=args.trace,
-                      recover=args.recover, tuning=tuning_from_args(args), lead=lead)
+                      recover=args.recover, tuning=tuning_from_args(args), lead=lead,
+                      telemetry=getattr(args, "telemetry", None), status=status)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -60,11 +64,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     d = design_from_args(args, p, "voltage")
     opts = run_options_from_args(args)
     stop_reason = install_stop_signals()
-    summary, node = run_controller(p, d, opts, should_stop=lambda: bool(stop_reason))
+    summary, node = run_controller(p, d, opts, should_stop=lambda: stop_reason[0] if stop_reason else False)
     if stop_reason:
         summary["interrupted_by"] = stop_reason[0]
-    if args.telemetry:
-        node.telemetry.write_csv(args.telemetry)
     if args.plot:
         from hil.app.plot import plot_run
 
