@@ -15,29 +15,59 @@ from hil.cli.args import EXIT_OK
 
 # The unit of every parameter, in the comment beside it ("-": a plain number).
 UNITS: dict[str, dict[str, str]] = {
-    "cartpole": {"M": "kg, cart", "m": "kg, pendulum", "l": "m, pivot to the pendulum's centre of mass",
-                 "J": "kg m^2, pendulum about its centre of mass", "b": "N s/m, cart viscous friction",
-                 "g": "m/s^2", "coulomb": "N, cart sliding friction (0 = none)",
-                 "stiction": "N, breakaway force (0 = equal to coulomb)",
-                 "pivot_damping": "N m s/rad, pivot viscous friction", "pivot_coulomb": "N m, pivot dry friction"},
-    "drive": {"R": "ohm, armature resistance", "L": "H, armature inductance (0 = ignore)",
-              "Kt": "N m/A, torque constant", "Ke": "V s/rad, back-EMF constant",
-              "gear_ratio": "-, motor turns per pulley turn", "pulley_radius": "m",
-              "rotor_inertia": "kg m^2"},
-    "driver": {"v_limit": "V, symmetric clamp", "watchdog": "s without a valid command",
-               "counter_max_gap": "-, largest accepted step of the command's 4-bit counter",
-               "current_limit": "A (0 = unlimited)"},
-    "encoders": {"cart_m_per_count": "m/count", "pend_rad_per_count": "rad/count", "cart_sign": "+1 or -1",
-                 "pend_sign": "+1 or -1", "cart_offset_m": "m, added after scaling",
-                 "pend_offset_rad": "rad, added after scaling (upright = hanging rest + pi)",
-                 "rate": "Hz, encoder samples"},
+    "cartpole": {
+        "M": "kg, cart",
+        "m": "kg, pendulum",
+        "l": "m, pivot to the pendulum's centre of mass",
+        "J": "kg m^2, pendulum about its centre of mass",
+        "b": "N s/m, cart viscous friction",
+        "g": "m/s^2",
+        "coulomb": "N, cart sliding friction (0 = none)",
+        "stiction": "N, breakaway force (0 = equal to coulomb)",
+        "pivot_damping": "N m s/rad, pivot viscous friction",
+        "pivot_coulomb": "N m, pivot dry friction",
+    },
+    "drive": {
+        "R": "ohm, armature resistance",
+        "L": "H, armature inductance (0 = ignore)",
+        "Kt": "N m/A, torque constant",
+        "Ke": "V s/rad, back-EMF constant",
+        "gear_ratio": "-, motor turns per pulley turn",
+        "pulley_radius": "m",
+        "rotor_inertia": "kg m^2",
+    },
+    "driver": {
+        "v_limit": "V, symmetric clamp",
+        "watchdog": "s without a valid command",
+        "counter_max_gap": "-, largest accepted step of the command's 4-bit counter",
+        "current_limit": "A (0 = unlimited)",
+    },
+    "encoders": {
+        "cart_m_per_count": "m/count",
+        "pend_rad_per_count": "rad/count",
+        "cart_sign": "+1 or -1",
+        "pend_sign": "+1 or -1",
+        "cart_offset_m": "m, added after scaling",
+        "pend_offset_rad": "rad, added after scaling (upright = hanging rest + pi)",
+        "rate": "Hz, encoder samples",
+    },
     "track": {"length": "m, total travel; end stops at +-length/2"},
-    "limits": {"theta_max": "rad, safe stop beyond", "x_max": "m, safe stop beyond (inside the end stops)",
-               "catch_angle": "rad, balancing starts within", "stale_time": "s, older encoder data is a fault"},
-    "control": {"q": "-, LQR Q diagonal on [theta, theta_dot, x, x_dot]", "r": "-, LQR R",
-                "rate": "Hz, control loop", "input": "force, acceleration or voltage (hil run needs voltage)"},
-    "estimator": {"force_noise": "N, process noise std per sample",
-                  "meas_noise_scale": "-, measurement noise in multiples of the quantisation noise"},
+    "limits": {
+        "theta_max": "rad, safe stop beyond",
+        "x_max": "m, safe stop beyond (inside the end stops)",
+        "catch_angle": "rad, balancing starts within",
+        "stale_time": "s, older encoder data is a fault",
+    },
+    "control": {
+        "q": "-, LQR Q diagonal on [theta, theta_dot, x, x_dot]",
+        "r": "-, LQR R",
+        "rate": "Hz, control loop",
+        "input": "force, acceleration or voltage (hil run needs voltage)",
+    },
+    "estimator": {
+        "force_noise": "N, process noise std per sample",
+        "meas_noise_scale": "-, measurement noise in multiples of the quantisation noise",
+    },
 }
 
 
@@ -58,8 +88,11 @@ def toml_value(v: Any) -> str:
 
 def params_toml(p: params_mod.RigParams) -> str:
     """The whole parameter set ``p`` as a TOML file :func:`hil.params.load` reads back to ``p``."""
-    lines = [f"# hil parameters {p.name}: every section and key (SI units); load with --params FILE",
-             'base = "default"', f"name = {toml_value(p.name)}"]
+    lines = [
+        f"# hil parameters {p.name}: every section and key (SI units); load with --params FILE",
+        'base = "default"',
+        f"name = {toml_value(p.name)}",
+    ]
     for section, cls in params_mod.SECTIONS.items():
         doc = (cls.__doc__ or "").strip().splitlines()[0]
         lines += ["", f"[{section}]  # {doc}"]
@@ -73,10 +106,15 @@ def params_toml(p: params_mod.RigParams) -> str:
 def register(sub: Any) -> argparse.ArgumentParser:
     """Add ``params`` to ``hil``'s subparsers."""
     p = sub.add_parser("params", help="print a full parameter set as a TOML file (to copy and edit)")
-    p.add_argument("params", metavar="PRESET|FILE",
-                   help=f"a preset ({', '.join(params_mod.PRESETS)}) or a TOML file")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override one parameter, e.g. cartpole.b=0 (repeatable)")
+    p.add_argument("params", metavar="PRESET|FILE", help=f"a preset ({', '.join(params_mod.PRESETS)}) or a TOML file")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override one parameter, e.g. cartpole.b=0 (repeatable)",
+    )
     p.set_defaults(func=cmd_params)
     return p
 

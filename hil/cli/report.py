@@ -10,11 +10,36 @@ from hil.cli.args import dumps_json
 
 __all__ = ["SUMMARY_KEYS", "dumps_json", "format_value", "print_summary", "summary_lines"]
 
-SUMMARY_KEYS = ("outcome", "balanced", "final_mode", "reason", "interrupted_by", "settle_time_s",
-                "max_abs_theta_rad", "max_abs_x_m", "final_theta_rad", "final_x_m", "max_abs_voltage_v",
-                "voltage_limit_v", "end_stop_impacts", "faults", "recoveries", "cycles", "deadline_misses",
-                "skipped_cycles", "host_stalls", "frames", "bus_state", "last_bus_error", "compute_us",
-                "sample_age_us", "estimate_rms_error", "sim_seconds", "wall_seconds", "realtime_factor")
+SUMMARY_KEYS = (
+    "outcome",
+    "balanced",
+    "final_mode",
+    "reason",
+    "interrupted_by",
+    "settle_time_s",
+    "max_abs_theta_rad",
+    "max_abs_x_m",
+    "final_theta_rad",
+    "final_x_m",
+    "max_abs_voltage_v",
+    "voltage_limit_v",
+    "end_stop_impacts",
+    "faults",
+    "recoveries",
+    "cycles",
+    "deadline_misses",
+    "skipped_cycles",
+    "host_stalls",
+    "frames",
+    "bus_state",
+    "last_bus_error",
+    "compute_us",
+    "sample_age_us",
+    "estimate_rms_error",
+    "sim_seconds",
+    "wall_seconds",
+    "realtime_factor",
+)
 
 
 def format_value(v: Any) -> str:
@@ -29,13 +54,15 @@ def format_value(v: Any) -> str:
     if isinstance(v, dict):
         if not v:
             return "-"
-        return "  ".join(f"{k} {'{' + format_value(x) + '}' if isinstance(x, dict) and x else format_value(x)}"
-                         for k, x in v.items())
+        return "  ".join(
+            f"{k} {'{' + format_value(x) + '}' if isinstance(x, dict) and x else format_value(x)}" for k, x in v.items()
+        )
     if isinstance(v, list):
         if not v:
             return "-"
-        return "; ".join(f"{format_value(f.get('t_s'))} s: {f.get('reason')}" if isinstance(f, dict) else
-                         format_value(f) for f in v)
+        return "; ".join(
+            f"{format_value(f.get('t_s'))} s: {f.get('reason')}" if isinstance(f, dict) else format_value(f) for f in v
+        )
     return str(v) if v != "" else "-"
 
 
