@@ -64,6 +64,22 @@ BAD_INPUTS = [
     ((*HIL, "run", *BUS, "--telemetry", f"{NO_DIR}/t.csv"), "--telemetry"),
     ((*HIL, "run", *BUS, "--trace", "{tmp}/t.pcap"), "unknown file type '.pcap'"),
     ((*HIL, "run", *BUS, "--rate", "4000"), "outside 1..3700 Hz"),
+    # hil run --design: options it would ignore, a design for other parameters ("{design}": hil design --json)
+    ((*HIL, "run", *BUS, "--design", "{design}", "--q", "1,0,1,0"), "--q would be ignored: --design"),
+    ((*HIL, "run", *BUS, "--design", "{design}", "--r", "0.2"), "--r would be ignored"),
+    ((*HIL, "run", *BUS, "--design", "{design}", "--q", "1,0,1,0", "--r", "1"), "--q, --r would be ignored"),
+    ((*HIL, "run", *BUS, "--design", "{design}", "--set", "control.rate=500"),
+     "--set control.rate=500 would be ignored"),
+    ((*HIL, "run", *BUS, "--design", "{design}", "--set", "cartpole.m=0.2"),
+     "was made for other parameters than --params default: cartpole.m = 0.109 there, 0.2 here"),
+    ((*HIL, "run", *BUS, "--design", "{design}", "--params", "seed-001"),
+     "was made for other parameters than --params seed-001"),
+    ((*HIL, "run", *BUS, "--design", "{design_unmarked}"), "does not say which parameters it was made for"),
+    ((*HIL, "run", *BUS, "--design", "{design_list}"), "not a design report"),
+    # hil params
+    ((*HIL, "params", "nope"), "neither a preset"),
+    ((*HIL, "params", "default", "--set", "cartpole.m=-1"), "cartpole.m must be > 0"),
+    ((*HIL, "params", "default", "--set", "cartpole.nope=1"), "unknown key cartpole.nope"),
     # hil check
     ((*HIL, "check", *BUS, "-b", "0"), "argument -b/--bitrate"),
     ((*HIL, "check", *BUS, "--duration", "0"), "argument --duration"),
@@ -96,8 +112,26 @@ BAD_INPUTS = [
 ]
 
 
+@pytest.fixture(scope="module")
+def designs(tmp_path_factory) -> dict[str, str]:
+    """Design files: ``hil design --json`` of the default preset, the same without the parameters it was
+    made for, and a JSON file that is no design."""
+    d = tmp_path_factory.mktemp("designs")
+    res = run((*HIL, "design", "--json"), d)
+    assert res.returncode == 0, res.stderr
+    rep = json.loads(res.stdout)
+    (d / "d.json").write_text(res.stdout)
+    (d / "unmarked.json").write_text(json.dumps({k: v for k, v in rep.items() if k != "design_params"}))
+    (d / "list.json").write_text("[1, 2]")
+    return {"{design}": str(d / "d.json"), "{design_unmarked}": str(d / "unmarked.json"),
+            "{design_list}": str(d / "list.json")}
+
+
 @pytest.mark.parametrize(("argv", "message"), BAD_INPUTS, ids=[" ".join(a[2:]) for a, _ in BAD_INPUTS])
-def test_a_bad_input_is_exit_2_and_one_clear_line(argv, message, tmp_path):
+def test_a_bad_input_is_exit_2_and_one_clear_line(argv, message, tmp_path, request):
+    if any("{design" in a for a in argv):
+        for key, path in request.getfixturevalue("designs").items():
+            argv = tuple(a.replace(key, path) for a in argv)
     argv = tuple(a.replace("{tmp}", str(tmp_path)) for a in argv)
     message = message.replace("{tmp}", str(tmp_path))
     res = run(argv, tmp_path)
