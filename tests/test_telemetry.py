@@ -1,0 +1,99 @@
+"""Telemetry: a bounded window, statistics over the whole run, and a file streamed as the run goes."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hil import params
+from hil.app.outcome import settle_time
+from hil.app.sim import SimConfig, run_sim
+from hil.control.angles import wrap_angle
+from hil.control.controller import Mode
+from hil.node.telemetry import COLUMNS, FLUSH_PERIOD_S, LogHistogram, Telemetry, read_csv
+
+from .conftest import cached_design
+from .test_inputs import REPO, _env
+
+P = params.load("default")
+
+
+def _row(t: float, theta: float = 0.0, age: float = 1e-4, sample: int = 0) -> tuple:
+    """A telemetry row at ``t`` [s] with the estimate's angle ``theta`` [rad] (the rest plausible)."""
+    return (t, int(Mode.BALANCING), theta, 0.0, theta, 0.0, 0.0, 0.0, 1.0, 1.0, sample, age, 1e-5, 2e-5, 1e-5, 1e-5)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(1e-7, 1.0), min_size=1, max_size=400), st.sampled_from([50, 90, 99, 99.9]))
+def test_the_histogram_percentile_is_within_two_percent_of_a_sample_value_at_that_rank(values, q):
+    h = LogHistogram()
+    for v in values:
+        h.add(v)
+    v = np.sort(values)
+    rank = max(1, math.ceil(q / 100 * len(v)))
+    assert abs(h.percentile(q) - v[rank - 1]) <= 0.02 * v[rank - 1]
+    assert h.max == v[-1] and h.min == v[0]
+
+
+def test_the_histogram_takes_zero_negative_and_nan_without_failing():
+    h = LogHistogram()
+    for v in (0.0, -1e-5, math.nan, 1e-3):
+        h.add(v)
+    assert h.n == 3 and h.min == -1e-5 and h.percentile(99.9) == 1e-3
+    assert math.isnan(LogHistogram().percentile(50))
+
+
+def test_the_window_is_bounded_and_the_statistics_cover_every_row():
+    tel = Telemetry(window=100)
+    for k in range(10_000):
+        tel.append(_row(k * 1e-3, theta=0.5 if k == 20 else 0.0))
+    tel.close()
+    assert len(tel.rows) == 100 and tel.count == 10_000 and tel.stats.rows == 10_000
+    assert tel.stats.max_abs_theta == 0.5  # row 20 left the window long ago; the statistics kept it
+    assert tel.stats.settle_time() == 21e-3
+    assert tel.array()["t"][0] == 9.9
+
+
+def test_a_whole_run_summary_equals_the_figures_computed_from_every_row():
+    res = run_sim(P, cached_design("default"), SimConfig(duration=4.0, theta0=0.2))
+    tel, s = res.node.telemetry.array(), res.summary
+    assert tel["t"].size == res.timing.cycles == 4000  # 4 s fit in the window: every row is there
+    theta = np.array([wrap_angle(v) for v in tel["theta_true"]])
+    assert s["settle_time_s"] == settle_time(tel["t"] - tel["t"][0], theta)
+    assert s["max_abs_theta_rad"] == np.max(np.abs(theta)) and s["max_abs_x_m"] == np.max(np.abs(tel["x_true"]))
+    assert s["final_theta_rad"] == theta[-1] and s["max_abs_voltage_v"] == np.max(np.abs(tel["voltage"]))
+    bal = tel["mode"] == int(Mode.BALANCING)
+    rms = np.sqrt(np.mean((tel["x_est"][bal] - tel["x_true"][bal]) ** 2))
+    assert math.isclose(s["estimate_rms_error"]["x"], rms, rel_tol=1e-9)
+    compute = (tel["t_read"] + tel["t_estimate"] + tel["t_control"] + tel["t_write"]) * 1e6
+    assert abs(s["compute_us"]["p50"] - np.percentile(compute, 50)) < 0.05 * np.percentile(compute, 50)
+    assert s["compute_us"]["max"] == np.max(compute)
+
+
+def test_the_file_is_flushed_each_second_of_the_run_before_it_ends(tmp_path):
+    path = tmp_path / "t.csv"
+    tel = Telemetry.open(path, period=1e-3)
+    for k in range(2500):
+        tel.append(_row(k * 1e-3))
+    on_disk = read_csv(path)  # the run has not ended: the file holds what a crash would leave
+    assert on_disk["t"][-1] >= 2.5 - 1e-3 - FLUSH_PERIOD_S - 1e-9
+    tel.close()
+    assert read_csv(path)["t"].size == 2500 and list(read_csv(path)) == list(COLUMNS)
+
+
+def test_a_streamed_sim_file_holds_every_cycle_with_the_truth_and_hil_plot_draws_it(tmp_path):
+    path = tmp_path / "run.csv"
+    res = run_sim(P, cached_design("default"), SimConfig(duration=2.0, telemetry=str(path), window_s=0.5))
+    data = read_csv(path)
+    assert data["t"].size == res.timing.cycles == 2000 and len(res.node.telemetry.rows) == 500
+    assert np.allclose(data["theta_true"][-500:], res.node.telemetry.array()["theta_true"], rtol=1e-8, atol=1e-12)
+    png = tmp_path / "run.png"
+    out = subprocess.run([sys.executable, "-m", "hil.cli", "plot", str(path), "-o", str(png)], capture_output=True,
+                         text=True, timeout=120, cwd=REPO, env=_env())
+    assert out.returncode == 0, out.stderr
+    assert png.stat().st_size > 10_000
