@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -17,6 +23,7 @@ from hil.timing import RealClock
 from hil.transport import BusOptions, FrameIO, open_bus
 
 from .conftest import cached_design
+from .test_inputs import REPO, _env
 
 P = params.load("default")
 
@@ -94,3 +101,89 @@ def test_hil_run_stops_on_stale_encoder_data_when_the_rig_goes_away():
     assert summary["wall_seconds"] < 4.0
     tel = node.telemetry.array()
     assert tel["voltage"][-1] == 0.0 and tel["enable"][-1] == 0.0
+
+
+# -- hil run as a user runs it, with no rig on the bus: what it says (subprocesses; no timing asserted) --
+
+def _hil(*argv: str) -> list[str]:
+    return [sys.executable, "-m", "hil.cli", *argv]
+
+
+NO_RIG = ("run", "-i", "virtual", "-c", "no-rig-here", "--ignore-config", "--rate", "200", "--no-tuning")
+
+
+def _on_a_terminal(argv: list[str], *, until: str | None = None, timeout: float = 60) -> tuple[subprocess.Popen, str]:
+    """Start ``argv`` with stderr on a pseudo-terminal; read it until ``until`` appears (or the process
+    ends); returns the process and what stderr said."""
+    master, slave = os.openpty()
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=slave, text=True, cwd=REPO, env=_env())
+    os.close(slave)
+    said = ""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and (until is None or until not in said):
+        ready, _, _ = select.select([master], [], [], 0.5)
+        if ready:
+            try:
+                chunk = os.read(master, 4096).decode(errors="replace")
+            except OSError:  # the process ended: the terminal is gone
+                break
+            if not chunk:
+                break
+            said += chunk
+        elif p.poll() is not None:
+            break
+    os.close(master)
+    return p, said
+
+
+def test_hil_run_with_no_rig_says_no_frames_and_leaves_the_angle_fields_empty():
+    res = subprocess.run(_hil(*NO_RIG, "--duration", "1", "--json"), capture_output=True, text=True, timeout=60,
+                         cwd=REPO, env=_env())
+    assert res.returncode == 1, res.stderr
+    s = json.loads(res.stdout)
+    assert s["outcome"].startswith("no frames from the rig: no EncoderSample on virtual/no-rig-here")
+    assert s["final_theta_rad"] is None and s["final_x_m"] is None and s["max_abs_theta_rad"] is None
+    assert s["settle_time_s"] is None and not s["balanced"]
+    text = subprocess.run(_hil(*NO_RIG, "--duration", "0.5"), capture_output=True, text=True, timeout=60,
+                          cwd=REPO, env=_env()).stdout
+    lines = dict(line.split(None, 1) for line in text.splitlines())
+    assert lines["final_theta_rad"] == "-" and lines["outcome"].startswith("no frames from the rig")
+    assert set(lines) >= {"balanced", "final_mode", "reason", "max_abs_voltage_v", "cycles", "deadline_misses",
+                          "skipped_cycles", "frames", "compute_us"}
+
+
+def test_hil_run_waits_for_the_rig_visibly_on_a_terminal_and_an_interrupt_says_so():
+    line = "waiting for the rig on virtual/no-rig-here (no EncoderSample yet)..."
+    p, said = _on_a_terminal(_hil(*NO_RIG), until=line)
+    assert line in said
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=30)
+    assert p.returncode == 0
+    lines = dict(row.split(None, 1) for row in out.splitlines())
+    assert lines["reason"] == "SIGINT" and lines["interrupted_by"] == "SIGINT"
+    assert lines["outcome"].startswith("interrupted by SIGINT after ")
+
+
+def test_hil_run_waits_silently_with_quiet_or_when_stderr_is_no_terminal():
+    p, said = _on_a_terminal(_hil(*NO_RIG, "--duration", "2", "--quiet"))
+    assert p.wait(timeout=30) == 1 and "waiting" not in said
+    res = subprocess.run(_hil(*NO_RIG, "--duration", "2"), capture_output=True, text=True, timeout=60, cwd=REPO,
+                         env=_env())
+    assert res.returncode == 1 and res.stderr == ""
+
+
+def test_an_interrupted_sim_says_so_and_a_pendulum_out_of_reach_says_why_it_was_never_caught():
+    p = subprocess.Popen(_hil("sim", "--lockstep", "--duration", "3600", "--json"), stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+    time.sleep(8)  # imports, then some simulated seconds
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err
+    s = json.loads(out)
+    assert s["reason"] == "SIGTERM" and s["outcome"].startswith("interrupted by SIGTERM after ")
+    assert s["balanced"] and s["sim_seconds"] < 3600  # it had caught the pendulum
+    res = subprocess.run(_hil("sim", "--lockstep", "--duration", "1", "--theta0", "0.5", "--json"),
+                         capture_output=True, text=True, timeout=60, cwd=REPO, env=_env())
+    s = json.loads(res.stdout)
+    assert res.returncode == 1 and s["final_mode"] == "stopped"
+    assert s["outcome"].startswith("never caught: |theta| never came inside the catch angle")
