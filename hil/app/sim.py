@@ -59,6 +59,7 @@ class SimConfig:
     switch_interval: float | None = None  # real time: the GIL hand-off [s] (None: RIG_THREAD_SWITCH_INTERVAL_S)
     telemetry: str | None = None  # the telemetry file, streamed as the run goes (None: only the window)
     window_s: float = DEFAULT_WINDOW_S  # run time kept in memory for the plot [s]
+    status: bool = False  # a progress line on stderr every PROGRESS_PERIOD_S of wall time
 
 
 @dataclass
@@ -103,11 +104,14 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                        Controller(design, Supervision.from_params(p), recover=cfg.recover), telemetry=telemetry)
     add_truth = telemetry.add_truth
     stop_requested = should_stop or (lambda: False)
+    progress = progress_line(cfg.duration, sys.stderr) if cfg.status else None
     wall0 = time.perf_counter()
     try:
         if cfg.lockstep:
 
             def cycle(k: int, t: float) -> bool:
+                if progress is not None and k % 1000 == 0:
+                    progress(t - t0)
                 # the rig's events up to this deadline (the command of the last cycle was taken then)
                 while (due := rig.next_due()) <= t + 1e-12:
                     rig.tick(due)
@@ -137,6 +141,8 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             notifier = can.Notifier(tap.bus, [logger]) if tap is not None else None
 
             def cycle(k: int, t: float) -> bool:
+                if progress is not None and k % 1000 == 0:
+                    progress(t - t0)
                 node.cycle(clock.now(), period)
                 s = rig.plant.s
                 add_truth((s.theta, s.theta_dot, s.x, s.x_dot), rig.driver.output(s.at_stop))
@@ -170,6 +176,25 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     wall = time.perf_counter() - wall0
     summary = summarize(node, rig, timing, sim_seconds=timing.cycles * period, wall_seconds=wall, rate=cfg.rate)
     return SimResult(node=node, rig=rig, timing=timing, summary=summary)
+
+
+PROGRESS_PERIOD_S = 5.0  # wall time between progress lines [s]
+
+
+def progress_line(duration: float, stream: Any) -> Callable[[float], None]:
+    """A function of the simulated time [s] that prints "hil sim: 120 of 3600 s simulated (7.9x real time)"
+    on ``stream`` every :data:`PROGRESS_PERIOD_S` of wall time."""
+    wall0 = time.monotonic()
+    next_at = [wall0 + PROGRESS_PERIOD_S]
+
+    def say(sim_t: float) -> None:
+        now = time.monotonic()
+        if now >= next_at[0]:
+            next_at[0] = now + PROGRESS_PERIOD_S
+            print(f"hil sim: {sim_t:.0f} of {duration:g} s simulated ({sim_t / (now - wall0):.1f}x real time)",
+                  file=stream, flush=True)
+
+    return say
 
 
 # The GIL hand-off interval while the rig runs in a thread beside the controller [s]. CPython's 5 ms

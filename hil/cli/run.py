@@ -70,7 +70,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.plot:
         from hil.app.plot import plot_run
 
-        plot_run(node.telemetry.array(), args.plot, title=f"hil run: {p.name}")
+        plot_run(node.telemetry.array(), args.plot, title=f"hil run: {p.name}{node.telemetry.window_note()}")
     print_summary(summary, args.json)
     if stop_reason and summary["final_mode"] != "fault":
         return EXIT_OK

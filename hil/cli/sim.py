@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 from firmware_sim.faults import add_fault_arguments, faults_from_args
@@ -37,6 +38,7 @@ def register(sub: Any) -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="random seed (disturbances)")
     s.add_argument("--disturbance", type=non_negative, default=0.0, help="random force on the cart, std [N]")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
+    s.add_argument("--quiet", action="store_true", help="no progress line on stderr")
     s.add_argument("--plot", metavar="FILE.png", help="plot theta, x, V and the estimate against the truth")
     s.add_argument("--trace", metavar="FILE", help="CAN trace (python-can logger; suffix .log/.asc/.blf)")
     s.add_argument("--telemetry", metavar="FILE.csv", help="per-cycle telemetry file")
@@ -65,14 +67,16 @@ def cmd_sim(args: argparse.Namespace) -> int:
     stop_reason = install_stop_signals()
     cfg = SimConfig(duration=args.duration, theta0=args.theta0, x0=args.x0, rate=rate, lockstep=args.lockstep,
                     seed=args.seed, disturbance=args.disturbance, trace=args.trace, faults=faults,
-                    hold=args.hold, recover=args.recover, telemetry=args.telemetry)
+                    hold=args.hold, recover=args.recover, telemetry=args.telemetry,
+                    status=not args.quiet and sys.stderr.isatty())
     result = run_sim(p, d, cfg, should_stop=lambda: stop_reason[0] if stop_reason else False)
     if stop_reason:
         result.summary["interrupted_by"] = stop_reason[0]
     if args.plot:
         from hil.app.plot import plot_run
 
-        plot_run(result.node.telemetry.array(), args.plot, title=f"hil sim: {p.name}, {rate:g} Hz")
+        tel = result.node.telemetry
+        plot_run(tel.array(), args.plot, title=f"hil sim: {p.name}, {rate:g} Hz{tel.window_note()}")
     print_summary(result.summary, args.json)
     if stop_reason:
         return EXIT_OK

@@ -226,6 +226,13 @@ class Telemetry:
             self.sink.close()
             self.sink = None
 
+    def window_note(self) -> str:
+        """" (the last N s of M s)" when the window holds less than the whole run, else "" (for plot titles)."""
+        if self.count <= len(self.window) or not self.window:
+            return ""
+        shown, run = self.window[-1][0] - self.window[0][0], self.stats.t_last - self.stats.t_first
+        return f" (the last {shown:.0f} s of {run:.0f} s)"
+
     @property
     def truth(self) -> list[tuple[float, ...]]:
         """The window's true states (theta, theta_dot, x, x_dot), oldest first (``hil sim``)."""
