@@ -55,6 +55,8 @@ BAD_INPUTS = [
     ((*HIL, "run", *BUS, "-b", "-1"), "argument -b/--bitrate"),
     ((*HIL, "run", *BUS, "-b", "fast"), "argument -b/--bitrate"),
     ((*HIL, "run", *BUS, "--fd", "--data-bitrate", "0"), "argument --data-bitrate"),
+    ((*HIL, "run", *BUS, "--data-bitrate", "2000000"), "--data-bitrate is the CAN FD data phase's bitrate: add --fd"),
+    ((*FW, *BUS, "--data-bitrate", "2000000"), "add --fd, or drop --data-bitrate"),
     ((*HIL, "run", *BUS, "--bus-kwargs", "foo=bar", "--duration", "0.1"), "--bus-kwargs foo"),
     ((*HIL, "run", *BUS, "--bus-kwargs", "novalue"), "expected KEY=VALUE"),
     ((*HIL, "run", *BUS, "--spin-us", "-5"), "argument --spin-us"),

@@ -149,6 +149,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser, *, default_interface: str
 
 def bus_options_from_args(args: argparse.Namespace) -> BusOptions:
     """The :class:`BusOptions` of :func:`add_bus_arguments` options; :class:`hil.errors.BusError` if bad."""
+    if args.data_bitrate is not None and not args.fd:
+        raise HilError("--data-bitrate is the CAN FD data phase's bitrate: add --fd, or drop --data-bitrate")
     return BusOptions(interface=args.interface, channel=args.channel, bitrate=args.bitrate, fd=args.fd,
                       data_bitrate=args.data_bitrate, ignore_config=args.ignore_config,
                       kwargs=parse_bus_kwargs(args.bus_kwargs))
