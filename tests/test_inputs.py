@@ -94,6 +94,8 @@ BAD_INPUTS = [
     ((*HIL, "plot", "t.csv", "-o", f"{NO_DIR}/p.png"), f"--output {NO_DIR}/p.png"),
     ((*HIL, "plot", "t.csv", "-o", "{tmp}"), "is a directory"),
     ((*HIL, "plot", "missing.csv", "-o", "{tmp}/p.png"), "cannot read telemetry"),
+    ((*HIL, "plot", "{csv_other}", "-o", "{tmp}/p.png"), "not a hil telemetry file: no column t, theta_est"),
+    ((*HIL, "plot", "{csv_ragged}", "-o", "{tmp}/p.png"), "the number of columns changed from 2 to 1"),
     # hil faults
     ((*HIL, "faults", "--params", "nope"), "neither a preset"),
     ((*HIL, "faults", "--seed", "x"), "argument --seed"),
@@ -116,8 +118,8 @@ BAD_INPUTS = [
 
 @pytest.fixture(scope="module")
 def designs(tmp_path_factory) -> dict[str, str]:
-    """Design files: ``hil design --json`` of the default preset, the same without the parameters it was
-    made for, and a JSON file that is no design."""
+    """Input files: ``hil design --json`` of the default preset, the same without the parameters it was
+    made for, a JSON file that is no design, and two CSV files that are no telemetry."""
     d = tmp_path_factory.mktemp("designs")
     res = run((*HIL, "design", "--json"), d)
     assert res.returncode == 0, res.stderr
@@ -125,13 +127,16 @@ def designs(tmp_path_factory) -> dict[str, str]:
     (d / "d.json").write_text(res.stdout)
     (d / "unmarked.json").write_text(json.dumps({k: v for k, v in rep.items() if k != "design_params"}))
     (d / "list.json").write_text("[1, 2]")
+    (d / "other.csv").write_text("a,b\n1,2\n")
+    (d / "ragged.csv").write_text("t,mode\n1,2\n3\n")
     return {"{design}": str(d / "d.json"), "{design_unmarked}": str(d / "unmarked.json"),
-            "{design_list}": str(d / "list.json")}
+            "{design_list}": str(d / "list.json"), "{csv_other}": str(d / "other.csv"),
+            "{csv_ragged}": str(d / "ragged.csv")}
 
 
 @pytest.mark.parametrize(("argv", "message"), BAD_INPUTS, ids=[" ".join(a[2:]) for a, _ in BAD_INPUTS])
 def test_a_bad_input_is_exit_2_and_one_clear_line(argv, message, tmp_path, request):
-    if any("{design" in a for a in argv):
+    if any(a.startswith(("{design", "{csv")) for a in argv):
         for key, path in request.getfixturevalue("designs").items():
             argv = tuple(a.replace(key, path) for a in argv)
     argv = tuple(a.replace("{tmp}", str(tmp_path)) for a in argv)

@@ -6,9 +6,21 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.errors import HilError
+
+MAX_POINTS = 200_000  # per line: more is neither visible nor quick to draw
+NEEDED = ("t", "theta_est", "theta_meas", "x_est", "voltage", "sample_age")
+
 
 def plot_run(data: dict[str, np.ndarray], path: str | Path, *, title: str = "") -> None:
-    """Write a 4-panel PNG of a run's telemetry (truth columns are drawn when present)."""
+    """Write a 4-panel PNG of a run's telemetry (truth columns are drawn when present); at most
+    :data:`MAX_POINTS` points a line (a long run is thinned evenly). :class:`HilError` when ``data`` lacks
+    a column the plot needs."""
+    missing = [c for c in NEEDED if c not in data]
+    if missing:
+        raise HilError(f"not a hil telemetry file: no column {', '.join(missing)}")
+    step = max(1, -(-data["t"].size // MAX_POINTS))
+    data = {k: v[::step] for k, v in data.items()}
     import matplotlib
 
     matplotlib.use("Agg")

@@ -259,11 +259,26 @@ class Telemetry:
 
 
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:
-    """Read a telemetry file back into column arrays."""
-    with open(path, newline="", encoding="utf-8") as fh:
-        r = csv.reader(fh)
-        header = next(r)
-        data = np.asarray([[float(v) for v in row] for row in r], dtype=float).reshape(-1, len(header))
+    """Read a telemetry file back into column arrays (numpy's C reader: a file of hours, millions of rows,
+    costs its numbers' 8 bytes each, not Python objects); ValueError for a malformed file, StopIteration for
+    an empty one."""
+    import warnings
+
+    with open(path, encoding="utf-8") as fh:
+        first = fh.readline()
+        if not first:
+            raise StopIteration("empty file")
+        header = first.strip().split(",")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # a header without rows: no data, not an error
+            try:
+                data = np.loadtxt(fh, delimiter=",", dtype=float, ndmin=2)
+            except ValueError as err:  # numpy's advice after the ';' is for programmers
+                raise ValueError(str(err).split(";")[0]) from None
+    if data.size == 0:
+        data = np.zeros((0, len(header)))
+    if data.shape[1] != len(header):
+        raise ValueError(f"{data.shape[1]} values a row under a header of {len(header)} columns")
     return {name: data[:, i] for i, name in enumerate(header)}
 
 
