@@ -32,13 +32,13 @@ from firmware_sim.bus_timing import BusSchedule, QueuedIO, frame_bits, next_upda
 from firmware_sim.faults import Fault
 from firmware_sim.rig import Rig, run_realtime
 from hil import params as params_mod
-from hil.app.outcome import controller_outcome, is_balanced, settle_time
+from hil.app.outcome import INTERRUPTED_ENDS, controller_outcome, describe_end, end_reason, is_balanced
 from hil.control.angles import wrap_angle
-from hil.control.controller import Controller, Mode, Supervision
+from hil.control.controller import Controller, Supervision
 from hil.control.design import Design
 from hil.node.control_node import ControlNode
 from hil.node.rig_io import DROPPED, RigInterface
-from hil.node.telemetry import percentiles_us
+from hil.node.telemetry import DEFAULT_WINDOW_S, Telemetry
 from hil.params import RigParams
 from hil.protocol import Codec, default_codec
 from hil.timing import LoopTiming, RealClock, SimClock, Tuning, run_fixed_rate, tuned
@@ -67,6 +67,9 @@ class SimConfig:
     switch_interval: float | None = None  # real time: the GIL hand-off [s] (None: RIG_THREAD_SWITCH_INTERVAL_S)
     ideal_timing: bool = False  # lock-step: frames arrive at once and commands act at once (no bus timing)
     rig_params: RigParams | None = None  # the simulated rig when it differs from the design's parameters
+    telemetry: str | None = None  # the telemetry file, streamed as the run goes (None: only the window)
+    window_s: float = DEFAULT_WINDOW_S  # run time kept in memory for the plot [s]
+    status: bool = False  # a progress line on stderr every PROGRESS_PERIOD_S of wall time
 
 
 @dataclass
@@ -164,11 +167,12 @@ class _LockstepBus:
 
 
 def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
-            should_stop: Callable[[], bool] | None = None) -> SimResult:
+            should_stop: Callable[[], bool | str] | None = None) -> SimResult:
     """Run rig + controller for ``cfg.duration`` seconds; returns telemetry, counters and a summary.
 
     ``p`` is what the controller believes (supervision limits, calibration); the rig is ``cfg.rig_params``
-    when set (a mismatch between design and rig), else ``p`` too.
+    when set (a mismatch between design and rig), else ``p`` too. ``should_stop()`` ends the run early
+    when true; a string (a signal's name) is then the stop's reason.
     """
     codec = default_codec()
     channel = f"hil-sim-{uuid.uuid4().hex[:12]}"
@@ -189,13 +193,14 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
         timed.attach(rig)
     ctl_side: Any = timed.ctl_tx if timed is not None else ctl_io
     foreign_side: Any = timed.foreign_tx if timed is not None else foreign
+    period = 1.0 / cfg.rate
+    telemetry = Telemetry.open(cfg.telemetry, period=period, window_s=cfg.window_s, truth=True)
     node = ControlNode(RigInterface(ctl_side, codec, p.encoders),
                        Controller(design, Supervision.from_params(p), recover=cfg.recover),
-                       simulated_time=cfg.lockstep)
-    period = 1.0 / cfg.rate
-    truth = node.telemetry.truth
-    applied = node.telemetry.applied
+                       simulated_time=cfg.lockstep, telemetry=telemetry)
+    add_truth = telemetry.add_truth
     stop_requested = should_stop or (lambda: False)
+    progress = progress_line(cfg.duration, sys.stderr) if cfg.status else None
     wall0 = time.perf_counter()
     try:
         if cfg.lockstep and timed is not None:
@@ -203,6 +208,8 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             latency = timed.latency
 
             def cycle(k: int, t: float) -> bool:
+                if progress is not None and k % 1000 == 0:
+                    progress(t - t0)
                 # the rig, the bus and the driver's PWM updates up to this deadline, then the controller
                 timed.run_until(t)
                 rig.advance_to(t)
@@ -212,18 +219,21 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                         foreign_side.send_message(msg)
                 ctl_tx.t = t + latency
                 node.cycle(t, period)
-                truth.append(rig.plant.s.mech)
-                applied.append(rig.driver.output(rig.plant.s.at_stop))
+                add_truth(rig.plant.s.mech, rig.driver.output(rig.plant.s.at_stop))
                 if tap is not None:
                     while (m := tap.bus.recv(0)) is not None:
                         m.timestamp = t
                         logger.on_message_received(m)
                 return True
 
-            timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=t0, should_stop=stop_requested)
+            timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=t0, should_stop=stop_requested,
+                                    keep=False)
+            node.ctl.stop(end_reason(stop_requested()))
         elif cfg.lockstep:
 
             def cycle(k: int, t: float) -> bool:
+                if progress is not None and k % 1000 == 0:
+                    progress(t - t0)
                 # the rig's events up to this deadline (the command of the last cycle was taken then)
                 while (due := rig.next_due()) <= t + 1e-12:
                     rig.tick(due)
@@ -234,15 +244,16 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                     rig.poll(t)
                 node.cycle(t, period)
                 rig.poll(t)  # the command acts from now
-                truth.append(rig.plant.s.mech)
-                applied.append(rig.driver.output(rig.plant.s.at_stop))
+                add_truth(rig.plant.s.mech, rig.driver.output(rig.plant.s.at_stop))
                 if tap is not None:
                     while (m := tap.bus.recv(0)) is not None:
                         m.timestamp = t
                         logger.on_message_received(m)
                 return True
 
-            timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=t0, should_stop=stop_requested)
+            timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=t0, should_stop=stop_requested,
+                                    keep=False)
+            node.ctl.stop(end_reason(stop_requested()))
         else:
             # Real time, in one process: both threads on one core. The GIL lets only one run at a time
             # anyway; on one core a stall of the (virtual) CPU freezes rig and controller together,
@@ -252,17 +263,19 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             notifier = can.Notifier(tap.bus, [logger]) if tap is not None else None
 
             def cycle(k: int, t: float) -> bool:
+                if progress is not None and k % 1000 == 0:
+                    progress(t - t0)
                 node.cycle(clock.now(), period)
                 s = rig.plant.s
-                truth.append((s.theta, s.theta_dot, s.x, s.x_dot))
-                applied.append(rig.driver.output(s.at_stop))
+                add_truth((s.theta, s.theta_dot, s.x, s.x_dot), rig.driver.output(s.at_stop))
                 return True
 
             try:
                 # the rig thread inherits the pinning
                 with tuned(pin), rig_in_thread(rig, clock, node, switch_interval=cfg.switch_interval):
                     timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=clock.now() + 0.01,
-                                            should_stop=stop_requested)
+                                            should_stop=stop_requested, keep=False)
+                    node.ctl.stop(end_reason(stop_requested()))
             finally:
                 if notifier is not None:
                     notifier.stop()
@@ -278,6 +291,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             node.safe_stop(clock.now(), "end of run")
             rig.poll(clock.now())
     finally:
+        telemetry.close()
         if logger is not None:
             # what the tap still holds: in lock-step everything since the last cycle, in real time what
             # came after the notifier's last read (a safe-stop frame at the very end)
@@ -295,6 +309,25 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     summary["sensor_to_actuator_delay_us"] = delay_summary(rig.command_delays)
     summary["rig_differences"] = params_mod.differences(p, rp)
     return SimResult(node=node, rig=rig, timing=timing, summary=summary)
+
+
+PROGRESS_PERIOD_S = 5.0  # wall time between progress lines [s]
+
+
+def progress_line(duration: float, stream: Any) -> Callable[[float], None]:
+    """A function of the simulated time [s] that prints "hil sim: 120 of 3600 s simulated (7.9x real time)"
+    on ``stream`` every :data:`PROGRESS_PERIOD_S` of wall time."""
+    wall0 = time.monotonic()
+    next_at = [wall0 + PROGRESS_PERIOD_S]
+
+    def say(sim_t: float) -> None:
+        now = time.monotonic()
+        if now >= next_at[0]:
+            next_at[0] = now + PROGRESS_PERIOD_S
+            print(f"hil sim: {sim_t:.0f} of {duration:g} s simulated ({sim_t / (now - wall0):.1f}x real time)",
+                  file=stream, flush=True)
+
+    return say
 
 
 # The GIL hand-off interval while the rig runs in a thread beside the controller [s]. CPython's 5 ms
@@ -377,41 +410,47 @@ def _reversals_per_s(v: np.ndarray, t: np.ndarray) -> float | None:
     return float(np.count_nonzero(np.diff(s))) / float(t[-1] - t[0])
 
 
+def second_half(node: ControlNode, t_first: float) -> dict[str, Any]:
+    """Over the run's second half (the cart has settled too), as far as the telemetry window holds it: max
+    |theta| [rad] and the cart's peak-to-peak [m] (the rig's truth), the command's sign reversals per second,
+    and ``from_s``, where the figures start (s from the start of the run)."""
+    tel = node.telemetry.array()
+    if not tel["t"].size:
+        return {"max_abs_theta_rad": None, "cart_peak_to_peak_m": None, "voltage_reversals_per_s": None,
+                "from_s": None}
+    t = tel["t"] - t_first
+    late = t >= t[-1] / 2
+    theta = np.array([wrap_angle(v) for v in tel["theta_true"][late]]) if "theta_true" in tel else \
+        tel["theta_est"][late]
+    x = tel["x_true"][late] if "x_true" in tel else tel["x_est"][late]
+    return {"max_abs_theta_rad": float(np.max(np.abs(theta))) if theta.size else None,
+            "cart_peak_to_peak_m": float(np.ptp(x)) if x.size else None,
+            "voltage_reversals_per_s": _reversals_per_s(tel["voltage"][late], t[late]),
+            "from_s": float(t[late][0]) if late.any() else None}
+
+
 def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: float, wall_seconds: float,
               rate: float) -> dict[str, Any]:
-    """The run's summary (what ``hil sim --json`` prints)."""
-    tel = node.telemetry.array()
-    t = tel["t"] - (tel["t"][0] if tel["t"].size else 0.0)
-    has_truth = "theta_true" in tel
-    theta = np.array([wrap_angle(v) for v in tel["theta_true"]]) if has_truth else tel["theta_est"]
-    x = tel["x_true"] if has_truth else tel["x_est"]
-    final_theta = float(theta[-1]) if theta.size else math.nan
-    compute = tel["t_read"] + tel["t_estimate"] + tel["t_control"] + tel["t_write"]
-    bal = tel["mode"] == int(Mode.BALANCING)
-    est_err: dict[str, float] = {}
-    if has_truth and bal.any():
-        for name in ("theta", "theta_dot", "x", "x_dot"):
-            err = tel[f"{name}_est"][bal] - tel[f"{name}_true"][bal]
-            est_err[name] = float(np.sqrt(np.mean(err**2)))
-    settle = settle_time(t, theta)
-    late = t >= t[-1] / 2 if t.size else np.zeros(0, dtype=bool)  # the second half: the cart has settled too
-    t0 = tel["t"][0] if tel["t"].size else 0.0
-    ctl = controller_outcome(node.ctl, t0)
-    return {
-        "balanced": is_balanced(node.ctl, final_theta, end_stop_impacts=rig.plant.s.impacts),
+    """The run's summary (what ``hil sim --json`` prints), from the telemetry's running statistics: every
+    figure covers the whole run, however long (the angle and position are the rig's truth); ``second_half``
+    covers the second half of the run as far as the telemetry window holds it (all of it for runs up to
+    twice the window)."""
+    st = node.telemetry.stats
+    ctl = controller_outcome(node.ctl, st.t_first if st.rows else 0.0)
+    impacts = rig.plant.s.impacts
+    summary = {
+        "balanced": is_balanced(node.ctl, st.final_theta, end_stop_impacts=impacts, clean_ends=INTERRUPTED_ENDS),
         "final_mode": ctl["final_mode"],
         "reason": ctl["reason"],
-        "settle_time_s": settle,
-        "max_abs_theta_rad": float(np.max(np.abs(theta))) if theta.size else math.nan,
-        "second_half": {"max_abs_theta_rad": float(np.max(np.abs(theta[late]))) if late.any() else None,
-                        "cart_peak_to_peak_m": float(np.ptp(x[late])) if late.any() else None,
-                        "voltage_reversals_per_s": _reversals_per_s(tel["voltage"][late], t[late])},
-        "max_abs_x_m": float(np.max(np.abs(x))) if x.size else math.nan,
-        "final_theta_rad": final_theta,
-        "final_x_m": float(x[-1]) if x.size else math.nan,
-        "max_abs_voltage_v": float(np.max(np.abs(tel["voltage"]))) if tel["voltage"].size else 0.0,
+        "settle_time_s": st.settle_time(),
+        "max_abs_theta_rad": st.max_abs_theta,
+        "second_half": second_half(node, st.t_first if st.rows else 0.0),
+        "max_abs_x_m": st.max_abs_x,
+        "final_theta_rad": st.final_theta,
+        "final_x_m": st.final_x,
+        "max_abs_voltage_v": st.max_abs_voltage,
         "voltage_limit_v": node.ctl.sup.v_limit,
-        "end_stop_impacts": rig.plant.s.impacts,
+        "end_stop_impacts": impacts,
         "faults": ctl["faults"],
         "recoveries": ctl["recoveries"],
         "host_stalls": {"count": len(rig.stalls), "max_s": max(rig.stalls, default=0.0)},
@@ -420,9 +459,11 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
         "deadline_misses": timing.misses,
         "skipped_cycles": timing.skipped,
         "frames": frame_counts(node, rig),
-        "compute_us": percentiles_us(compute),
-        "estimate_rms_error": est_err,
+        "compute_us": st.compute.percentiles_us(),
+        "estimate_rms_error": st.estimate_rms_error(),
         "sim_seconds": sim_seconds,
         "wall_seconds": wall_seconds,
         "realtime_factor": sim_seconds / wall_seconds if wall_seconds > 0 else math.inf,
     }
+    summary["outcome"] = describe_end(summary, node.ctl, st)
+    return summary

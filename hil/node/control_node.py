@@ -23,10 +23,11 @@ class ControlNode:
 
     def __init__(self, rig: RigInterface, controller: Controller, *, heartbeat_period: float = 0.1,
                  timer: Callable[[], float] = time.perf_counter, record: bool = True,
-                 simulated_time: bool = False) -> None:
+                 simulated_time: bool = False, telemetry: Telemetry | None = None) -> None:
         self.rig = rig
         self.ctl = controller
-        self.telemetry = Telemetry()
+        # default: the last DEFAULT_WINDOW_S of the loop in memory, no file
+        self.telemetry = telemetry if telemetry is not None else Telemetry.open(None, period=controller.design.dt)
         self.heartbeat_period = heartbeat_period
         self._next_heartbeat: float | None = None
         self._hb_counter = 0
