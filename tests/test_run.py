@@ -172,10 +172,13 @@ def test_hil_run_waits_silently_with_quiet_or_when_stderr_is_no_terminal():
     assert res.returncode == 1 and res.stderr == ""
 
 
-def test_an_interrupted_sim_says_so_and_a_pendulum_out_of_reach_says_why_it_was_never_caught():
-    p = subprocess.Popen(_hil("sim", "--lockstep", "--duration", "3600", "--json"), stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, cwd=REPO, env=_env())
-    time.sleep(8)  # imports, then some simulated seconds
+def test_an_interrupted_sim_says_so_and_a_pendulum_out_of_reach_says_why_it_was_never_caught(tmp_path):
+    tel = tmp_path / "tel.csv"
+    p = subprocess.Popen(_hil("sim", "--lockstep", "--duration", "3600", "--json", "--telemetry", str(tel)),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=_env())
+    t0 = time.monotonic()  # wait for 3 simulated seconds in the streamed telemetry (the catch settles in 1.2 s)
+    while time.monotonic() - t0 < 120 and not (tel.exists() and tel.read_text().count("\n") > 3000):
+        time.sleep(0.2)
     p.send_signal(signal.SIGTERM)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 0, err
