@@ -8,8 +8,8 @@ position loop):
 - ``step±A``: voltage steps at several amplitudes A in both directions, then 0 V to coast (inertia, force
   per volt, viscous and dry friction separate by amplitude);
 - ``prbs``: a pseudo-random binary voltage around a weak position loop (held-out validation data);
-- ``swing``: a square wave at the pendulum's expected frequency, then ``decay``: 0 V while the pendulum
-  swings freely (frequency -> centre of mass and inertia, decay -> pivot friction).
+- ``swing``: a square wave at the pendulum's expected frequency, then 0 V while the pendulum swings freely
+  (frequency -> centre of mass and inertia, decay -> pivot friction).
 
 Safety, by construction: every command is clamped to ``v_max``; a segment ends early when the cart passes
 the guard (``guard`` of ``x_max``); the whole programme stops at 0 V and disabled, never to re-enable, on
@@ -63,6 +63,7 @@ class Segment:
     duration: float
     program: Callable[[float, float, float], float]
     ramp: bool = False
+    guarded: bool = True  # ends early at the guard (the free swing does not: its own limits hold it)
 
 
 def pendulum_frequency(p: RigParams) -> float:
@@ -72,7 +73,7 @@ def pendulum_frequency(p: RigParams) -> float:
 
 
 def plan(p: RigParams, safety: Safety, *, amplitudes: tuple[float, ...] = (1.5, 3.0, 4.5), step_on: float = 0.4,
-         step_off: float = 0.5, ramp_rate: float = 3.0, decay: float = 8.0, seed: int = 1) -> list[Segment]:
+         step_off: float = 0.5, ramp_rate: float = 1.0, decay: float = 8.0, seed: int = 1) -> list[Segment]:
     """The experiments for a rig expected to be like ``p`` (its pendulum frequency), within ``safety``."""
     v = safety.v_max
     segs: list[Segment] = []
@@ -91,9 +92,13 @@ def plan(p: RigParams, safety: Safety, *, amplitudes: tuple[float, ...] = (1.5, 
     w = pendulum_frequency(p)
     cycles = 3
     swing_v = min(1.5, v)
-    segs.append(Segment("swing", cycles * 2 * math.pi / w,
-                        lambda t, x, xd: swing_v * (1.0 if math.sin(w * t) >= 0 else -1.0) - 8.0 * x))
-    segs.append(Segment("decay", decay, lambda t, x, xd: 0.0))
+    t_ex = cycles * 2 * math.pi / w
+
+    def swing(t: float, x: float, xd: float) -> float:
+        """A square wave at the expected frequency (weakly centred), then exactly 0 V: the free decay."""
+        return swing_v * (1.0 if math.sin(w * t) >= 0 else -1.0) - 8.0 * x if t < t_ex else 0.0
+
+    segs.append(Segment("swing", t_ex + decay, swing, guarded=False))
     return segs
 
 
@@ -210,7 +215,7 @@ class Experiments:
         if seg.ramp and self._loose_at is None and abs(xs - self._x0) > 0.002:
             self._loose_at = t
         ended = t >= seg.duration or (seg.ramp and self._loose_at is not None and t - self._loose_at > 0.15)
-        if abs(xs) > sf.guard * sf.x_max and seg.name != "decay":
+        if abs(xs) > sf.guard * sf.x_max and seg.guarded:
             ended = True
         if ended:
             self.index += 1

@@ -1,0 +1,431 @@
+"""The grey-box fit: the rig's own nonlinear physics (:class:`firmware_sim.plant.Plant`) against the record.
+
+The record is cut into windows; each is simulated from the state at its start (position and angle from a
+cubic through the counts around it; the two speeds are unknowns of the fit, multiple shooting) under the recorded commands, each acting from its own stamp, and compared
+with the encoder counts. Residuals are in units of the quantisation noise (resolution / sqrt(12)) against
+the count's centre, the unbiased reading of a floored count: a model as good as the encoders gives an RMS
+of about 1. scipy's ``least_squares`` (trust region, bounds, soft-L1 loss) fits, in three stages:
+
+1. the pendulum's frequency and decay from the free swing, read off its zero crossings and peaks;
+2. the cart: total moving mass, force per volt, total viscous damping, Coulomb friction and the stiction
+   above it, on the cart windows (x residuals);
+3. the pendulum: equivalent length (J + m l^2)/(m l), pivot damping and pivot Coulomb friction, and the
+   swing's initial state, on the free decay (theta residuals).
+
+What the data determine, and so what is fitted, are these combinations; the physical split comes from the
+START parameters (see :func:`to_params`). One window in four, and the last 30 % of the decay, are held out
+for validation. Confidence intervals: the Gauss-Newton covariance s^2 (J^T J)^-1 at the solution.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from firmware_sim.plant import Plant, quasi_static_current
+from hil.ident.record import Record, RecordError
+from hil.params import RigParams
+
+CART = ("M_total", "force_per_volt", "b_total", "coulomb", "stiction_excess")
+# the cart's coordinates in the fit: the scale (force per volt) and the ratios the motion fixes by itself
+CART_FIT = ("force_per_volt", "M_total/fpv", "b_total/fpv", "coulomb/fpv", "stiction_excess/fpv")
+PEND = ("L_eq", "pivot_damping", "pivot_coulomb")
+UNITS = {"M_total": "kg", "force_per_volt": "N/V", "b_total": "N s/m", "coulomb": "N", "stiction_excess": "N",
+         "L_eq": "m", "pivot_damping": "N m s/rad", "pivot_coulomb": "N m"}
+WINDOW_S = 1.0
+PRE_S = 0.02  # the first guess of a window's initial state: a cubic through the samples within 20 ms of it
+DECAY_MIN_S = 3.0
+HOLDOUT_EVERY = 4
+DECAY_FIT_FRACTION = 0.7
+Z95 = 1.96
+MAX_ITERATIONS = 12
+MODEL_STEP_S = 1e-3  # RK4 step of the model (the rig simulator itself takes 0.25 ms)
+
+
+@dataclass
+class Window:
+    """One stretch to simulate: initial state (theta from upright [rad], rates, x [m]), the voltage in
+    force at its start [V], events (dt [s] since the last, new voltage or None, sample index or -1), and
+    the measured samples (x [m], theta [rad]) with whether each is fitted."""
+
+    kind: str
+    t0: float
+    y0: tuple[float, float, float, float]
+    v0: float
+    events: list[tuple[float, float | None, int]]
+    x: np.ndarray
+    theta: np.ndarray
+    t: np.ndarray
+    fit_mask: np.ndarray
+    holdout: bool = False
+
+
+@dataclass
+class Fit:
+    """The identified values (by name, SI), their standard errors, residual RMS per stage, notes."""
+
+    values: dict[str, float]
+    std: dict[str, float]
+    residual_rms: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    decay: dict[str, Any] = field(default_factory=dict)
+    evaluations: int = 0
+    ratios: dict[str, float] = field(default_factory=dict)  # the cart's figures per force-per-volt
+    ratios_std: dict[str, float] = field(default_factory=dict)
+
+
+def calibrated(rec: Record, p: RigParams) -> tuple[np.ndarray, np.ndarray]:
+    """(x [m], theta [rad], unwrapped) of every sample by the calibration of ``p`` (count centres)."""
+    e = p.encoders
+    x = e.cart_sign * (rec.cart_count + 0.5) * e.cart_m_per_count + e.cart_offset_m
+    th = e.pend_sign * (rec.pend_count + 0.5) * e.pend_rad_per_count + e.pend_offset_rad
+    return x, th
+
+
+def rest_angle(rec: Record, theta: np.ndarray) -> float:
+    """The measured angle [rad] of the pendulum hanging at rest: the mean before the first enabled command."""
+    t_on = rec.t_cmd[rec.enable][0]
+    before = theta[rec.t_sample < t_on]
+    if before.size < 50:
+        raise RecordError("the record does not start with the pendulum at rest and the motor disabled")
+    return float(np.mean(before))
+
+
+def decay_span(rec: Record) -> tuple[float, float] | None:
+    """(start, end) [s] of the longest stretch of enabled 0 V commands, if at least DECAY_MIN_S long."""
+    zero = rec.enable & (rec.voltage == 0.0)
+    best, start = None, None
+    for t, z in zip(rec.t_cmd, zero):
+        if z and start is None:
+            start = t
+        elif not z and start is not None:
+            if best is None or t - start > best[1] - best[0]:
+                best = (start, t)
+            start = None
+    if start is not None and (best is None or rec.t_cmd[-1] - start > best[1] - best[0]):
+        best = (start, float(rec.t_cmd[-1]))
+    return best if best is not None and best[1] - best[0] >= DECAY_MIN_S else None
+
+
+def _initial(t: np.ndarray, y: np.ndarray, t0: float) -> tuple[float, float]:
+    """(value, rate) at t0: a cubic through the samples within PRE_S of it; a constant count is at rest."""
+    m = np.abs(t - t0) <= PRE_S
+    if m.sum() < 5 or np.ptp(y[m]) == 0:
+        return float(y[np.argmin(np.abs(t - t0))]), 0.0
+    c = np.polyfit(t[m] - t0, y[m], 3)
+    return float(c[3]), float(c[2])
+
+
+def windows(rec: Record, p: RigParams) -> list[Window]:
+    """The record's windows: the cart's (WINDOW_S each, where the cart moves) and the free decay's."""
+    x, th_meas = calibrated(rec, p)
+    th = th_meas - rest_angle(rec, th_meas) + math.pi
+    t = rec.t_sample
+    applied = np.clip(rec.applied(), -p.driver.v_limit, p.driver.v_limit)
+    span = decay_span(rec)
+    t_first = float(rec.t_cmd[rec.enable][0])
+    spans: list[tuple[str, float, float]] = []
+    a = t_first
+    while a + WINDOW_S <= t[-1]:
+        b = a + WINDOW_S
+        if span is not None and b > span[0] and a < span[1]:
+            a = float(span[1])
+            continue
+        spans.append(("cart", a, b))
+        a = b
+    if span is not None:
+        spans.append(("decay", float(span[0]), min(float(span[1]), float(t[-1]))))
+    out: list[Window] = []
+    k_cart = 0
+    for kind, a, b in spans:
+        idx = np.nonzero((t > a) & (t <= b))[0]
+        if idx.size < 10 or (kind == "cart" and np.ptp(rec.cart_count[idx]) < 5):
+            continue
+        x0, v0 = _initial(t, x, a)
+        th0, w0 = _initial(t, th, a)
+        ci = np.nonzero((rec.t_cmd > a) & (rec.t_cmd <= b))[0]
+        before = np.nonzero(rec.t_cmd <= a)[0]
+        volt0 = float(applied[before[-1]]) if before.size else 0.0
+        merged = sorted([(float(rec.t_cmd[i]), 0, float(applied[i])) for i in ci] +
+                        [(float(t[j]), 1, float(n)) for n, j in enumerate(idx)])
+        events: list[tuple[float, float | None, int]] = []
+        last = a
+        for te, kind_e, val in merged:
+            events.append((te - last, val if kind_e == 0 else None, int(val) if kind_e == 1 else -1))
+            last = te
+        fit_mask = np.ones(idx.size, bool)
+        holdout = False
+        if kind == "decay":
+            fit_mask = t[idx] <= a + DECAY_FIT_FRACTION * (b - a)
+        else:
+            holdout = k_cart % HOLDOUT_EVERY == HOLDOUT_EVERY - 1
+            k_cart += 1
+        out.append(Window(kind, a, (th0, w0, x0, v0), volt0, events, x[idx], th[idx], t[idx], fit_mask, holdout))
+    if not any(w.kind == "cart" for w in out):
+        raise RecordError("no stretch where the cart moved: nothing to identify the cart from")
+    return out
+
+
+def to_params(start: RigParams, v: dict[str, float]) -> RigParams:
+    """The parameter set with the identified combinations ``v`` put into START's physical terms.
+
+    The drive keeps START's R, gear ratio, pulley radius, rotor inertia and Ke/Kt; Kt follows from the force
+    per volt, b = b_total - back-EMF damping (if that would be negative: b = 0 and Ke takes all of b_total);
+    M = M_total - m - reflected rotor mass; J = m l (L_eq - l) with START's m and l.
+    """
+    cp, d = start.cartpole, start.drive
+    v = {k: float(val) for k, val in v.items()}  # plain floats: the plant's arithmetic is scalar Python
+    out_cp, out_d = cp, d
+    if "force_per_volt" in v:
+        kt = v["force_per_volt"] * d.R * d.pulley_radius / d.gear_ratio
+        ke = kt * d.Ke / d.Kt
+        out_d = replace(d, Kt=kt, Ke=ke)
+        b = v["b_total"] - out_d.back_emf_damping
+        if b < 0:
+            out_d = replace(out_d, Ke=v["b_total"] * d.R * d.pulley_radius**2 / (d.gear_ratio**2 * kt))
+            b = 0.0
+        coulomb = max(0.0, v["coulomb"])
+        stiction = coulomb + max(0.0, v["stiction_excess"])
+        out_cp = replace(out_cp, M=v["M_total"] - cp.m - d.reflected_mass, b=b, coulomb=coulomb,
+                         stiction=stiction if stiction > coulomb else 0.0)
+    if "L_eq" in v:
+        out_cp = replace(out_cp, J=cp.m * cp.l * (v["L_eq"] - cp.l), pivot_damping=max(0.0, v["pivot_damping"]),
+                         pivot_coulomb=max(0.0, v["pivot_coulomb"]))
+    return replace(start, cartpole=out_cp, drive=out_d)
+
+
+def combinations(p: RigParams) -> dict[str, float]:
+    """The identifiable combinations of a parameter set (the fit's coordinates), for a start or a truth."""
+    cp, d = p.cartpole, p.drive
+    return {"M_total": cp.M + d.reflected_mass + cp.m, "force_per_volt": d.force_per_volt,
+            "b_total": cp.b + d.back_emf_damping, "coulomb": cp.coulomb,
+            "stiction_excess": max(0.0, cp.breakaway - cp.coulomb),
+            "L_eq": (cp.J + cp.m * cp.l**2) / (cp.m * cp.l), "pivot_damping": cp.pivot_damping,
+            "pivot_coulomb": cp.pivot_coulomb}
+
+
+def simulate(p: RigParams, w: Window, y0: tuple[float, float, float, float] | None = None) -> tuple[
+        np.ndarray, np.ndarray]:
+    """(x [m], theta [rad]) the model ``p`` gives at the window's samples, from its initial state."""
+    th0, w0, x0, v0 = (float(v) for v in (y0 or w.y0))
+    stop = p.track.length / 2
+    plant = Plant(p, theta0=th0, x0=max(-0.999 * stop, min(0.999 * stop, x0)), max_step=MODEL_STEP_S)
+    s = plant.s
+    s.theta_dot, s.x_dot = w0, v0
+    volt = w.v0
+    s.current = quasi_static_current(p.drive, volt, v0)
+    xs = np.empty(w.x.size)
+    ths = np.empty(w.x.size)
+    for dt, new_v, j in w.events:
+        plant.advance(dt, volt)
+        if new_v is not None:
+            volt = new_v
+        else:
+            xs[j], ths[j] = s.x, s.theta
+    return xs, ths
+
+
+def sigmas(p: RigParams) -> tuple[float, float]:
+    """Quantisation noise [m], [rad] of the two encoders: resolution / sqrt(12)."""
+    return p.encoders.cart_m_per_count / math.sqrt(12), p.encoders.pend_rad_per_count / math.sqrt(12)
+
+
+def free_decay(w: Window) -> dict[str, Any]:
+    """Frequency and decay of the free swing, read off the data: zero crossings and half-cycle peaks.
+
+    Returns the damped angular frequency [rad/s], the peak amplitudes [rad], and which decay law fits
+    them better: ``linear`` (dry pivot friction: a fixed loss per half cycle) or ``exponential`` (viscous).
+    """
+    phi = w.theta - math.pi
+    t = w.t
+    sgn = np.signbit(phi)
+    cross = np.nonzero(sgn[1:] != sgn[:-1])[0]
+    if cross.size < 4:
+        raise RecordError("the free decay has fewer than two swings: no pendulum frequency to read")
+    tc = t[cross] - phi[cross] * (t[cross + 1] - t[cross]) / (phi[cross + 1] - phi[cross])
+    half = float(np.median(np.diff(tc)))
+    peaks = np.array([np.max(np.abs(phi[cross[i]:cross[i + 1] + 1])) for i in range(cross.size - 1)])
+    n = np.arange(peaks.size)
+    lin = np.polyfit(n, peaks, 1)
+    ex = np.polyfit(n, np.log(peaks), 1)
+    r_lin = float(np.sqrt(np.mean((np.polyval(lin, n) - peaks) ** 2)))
+    r_exp = float(np.sqrt(np.mean((np.exp(np.polyval(ex, n)) - peaks) ** 2)))
+    loss = float(peaks[0] - peaks[-1])
+    law = "none" if loss < 0.01 * peaks[0] else ("linear" if r_lin < r_exp else "exponential")
+    amp = float(peaks[0])
+    w_d = math.pi / half
+    return {"omega_rad_s": w_d, "omega_small_swing_rad_s": w_d * (1 + amp**2 / 16), "first_peak_rad": amp,
+            "last_peak_rad": float(peaks[-1]), "half_cycles": int(peaks.size), "law": law,
+            "rms_linear_rad": r_lin, "rms_exponential_rad": r_exp}
+
+
+def cart_ratios(rec: Record, start: RigParams) -> dict[str, float]:
+    """The first guess of the cart's ratios by equation error: linear least squares of
+    V = (M_total/fpv) x_dd + (b_total/fpv) x_dot + (coulomb/fpv) sign(x_dot) on the sliding samples, with
+    smoothed derivatives (Savitzky-Golay, 41 ms) and the pendulum's reaction left out."""
+    from scipy.signal import savgol_filter
+
+    x, _ = calibrated(rec, start)
+    t = rec.t_sample
+    dt = float(np.median(np.diff(t)))
+    v = savgol_filter(x, 41, 3, deriv=1, delta=dt)
+    a = savgol_filter(x, 41, 3, deriv=2, delta=dt)
+    idx = np.clip(np.searchsorted(rec.t_cmd, t, side="right") - 1, 0, None)
+    volts = np.clip(rec.applied(), -start.driver.v_limit, start.driver.v_limit)[idx]
+    use = (np.abs(v) > 0.02) & (t > rec.t_cmd[rec.enable][0])
+    if use.sum() < 100:
+        raise RecordError("the cart hardly moved (under 0.1 s above 2 cm/s): nothing to identify it from")
+    A = np.column_stack([a[use], v[use], np.sign(v[use])])
+    coef, *_ = np.linalg.lstsq(A, volts[use], rcond=None)
+    return {"M_total/fpv": max(float(coef[0]), 1e-3), "b_total/fpv": max(float(coef[1]), 0.0),
+            "coulomb/fpv": max(float(coef[2]), 0.0), "stiction_excess/fpv": 0.0}
+
+
+def _block_sparsity(ws: Sequence[Window], n_global: int) -> Any:
+    """Which residuals each unknown moves: the globals all; a window's own two initial speeds only its rows
+    (so finite differences perturb every window's speeds in one evaluation)."""
+    from scipy.sparse import lil_matrix
+
+    rows = [int(w.fit_mask.sum()) for w in ws]
+    nw = len(ws)
+    m = lil_matrix((sum(rows), n_global + 2 * nw), dtype=int)
+    m[:, :n_global] = 1
+    r0 = 0
+    for k, n in enumerate(rows):
+        m[r0:r0 + n, n_global + k] = 1
+        m[r0:r0 + n, n_global + nw + k] = 1
+        r0 += n
+    return m
+
+
+def _solve(fun: Any, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, scale: np.ndarray, *,
+           steps: np.ndarray | float = 1e-4, sparsity: Any = None) -> Any:
+    x0 = np.clip(x0, lo + 1e-9 * scale, hi - 1e-9 * scale)
+    return least_squares(fun, x0, bounds=(lo, hi), x_scale=scale, loss="soft_l1", f_scale=3.0, diff_step=steps,
+                         xtol=1e-5, ftol=1e-5, max_nfev=MAX_ITERATIONS, jac_sparsity=sparsity)
+
+
+def _std(res: Any, n_params: int) -> np.ndarray:
+    """Standard errors of the first ``n_params`` unknowns (the others marginalised): s^2 (J^T J)^-1."""
+    r = res.fun
+    jac = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
+    dof = max(1, r.size - jac.shape[1])
+    s2 = float(r @ r) / dof
+    jtj = jac.T @ jac
+    try:
+        cov = np.linalg.pinv(jtj) * s2
+    except np.linalg.LinAlgError:  # pragma: no cover
+        return np.full(n_params, math.inf)
+    return np.sqrt(np.clip(np.diag(cov), 0.0, None))[:n_params]
+
+
+def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
+    """Fit the rig's combinations to ``rec``; START gives the calibration, the split and the first guess."""
+    ws = windows(rec, start)
+    sx, sth = sigmas(start)
+    g = start.cartpole.g
+    cart_ws = [w for w in ws if w.kind == "cart" and not w.holdout]
+    decay_ws = [w for w in ws if w.kind == "decay"]
+    guess = combinations(start)
+    fit = Fit(values=dict(guess), std={k: math.nan for k in guess})
+    nfev = 0
+    if decay_ws:
+        fit.decay = free_decay(decay_ws[0])
+        fit.values["L_eq"] = g / fit.decay["omega_small_swing_rad_s"] ** 2
+    else:
+        fit.notes.append("no free decay in the record: L_eq and the pivot friction are START's")
+
+    # stage 2: the cart, from the regression's ratios and START's scale
+    ratios = cart_ratios(rec, start)
+    fit.ratios = dict(ratios)
+    m_min = start.cartpole.m + start.drive.reflected_mass + 0.01
+
+    def cart_values(vec: np.ndarray) -> dict[str, float]:
+        fpv = float(vec[0])
+        return {"force_per_volt": fpv, "M_total": max(m_min, vec[1] * fpv), "b_total": vec[2] * fpv,
+                "coulomb": vec[3] * fpv, "stiction_excess": vec[4] * fpv}
+
+    nw = len(cart_ws)
+
+    def cart_res(vec: np.ndarray) -> np.ndarray:
+        p = to_params(start, {**fit.values, **cart_values(vec)})
+        out = []
+        for k, w in enumerate(cart_ws):  # each window's cart and swing speed at its start are unknowns too
+            th0, w0, x0_, v0 = w.y0
+            x, _ = simulate(p, w, (th0, w0 + vec[5 + nw + k], x0_, v0 + vec[5 + k]))
+            out.append(((x - w.x) / sx)[w.fit_mask])
+        return np.concatenate(out)
+
+    x0 = np.concatenate([[guess["force_per_volt"], ratios["M_total/fpv"], ratios["b_total/fpv"],
+                          ratios["coulomb/fpv"], max(ratios["stiction_excess/fpv"], 0.02)], np.zeros(2 * nw)])
+    lo = np.concatenate([[1e-3, 1e-3, 0.0, 0.0, 0.0], np.full(nw, -0.3), np.full(nw, -2.0)])
+    hi = np.concatenate([[1e3, 1e3, 1e3, 10.0, 10.0], np.full(nw, 0.3), np.full(nw, 2.0)])
+    scale = np.concatenate([[0.5, 0.1, 1.0, 0.1, 0.1], np.full(nw, 0.005), np.full(nw, 0.05)])
+    steps = np.concatenate([[1e-4, 1e-4, 1e-4, 1e-3, 5e-3], np.full(2 * nw, 1e-4)])
+    res = _solve(cart_res, x0, lo, hi, scale, steps=steps, sparsity=_block_sparsity(cart_ws, 5))
+    nfev += res.nfev + res.njev * 7
+    fit.values.update(cart_values(res.x))
+    for k, w in enumerate(cart_ws):
+        w.y0 = (w.y0[0], w.y0[1] + res.x[5 + nw + k], w.y0[2], w.y0[3] + res.x[5 + k])
+    std = _std(res, 5)
+    fit.ratios = {k: float(v) for k, v in zip(CART_FIT[1:], res.x[1:5])}
+    fit.ratios_std = {k: float(v) for k, v in zip(CART_FIT[1:], std[1:])}
+    rel = std[0] / res.x[0]  # the scale's relative error carries into every absolute figure
+    for k, r_name, r_std in zip(("M_total", "b_total", "coulomb", "stiction_excess"), CART_FIT[1:], std[1:]):
+        ratio = float(res.x[CART_FIT.index(r_name)])
+        fit.std[k] = abs(fit.values[k]) * math.hypot(rel, r_std / ratio if ratio else 0.0) if ratio else \
+            float(r_std * res.x[0])
+    fit.std["force_per_volt"] = float(std[0])
+    fit.residual_rms["cart_x_quanta"] = float(np.sqrt(np.mean(res.fun**2)))
+
+    # stage 3: the pendulum, on the free decay (and the swing's initial state, 2 more unknowns)
+    if decay_ws:
+        w = decay_ws[0]
+        pn = list(PEND)
+        l_min = start.cartpole.l * 1.0001
+
+        def pend_res(vec: np.ndarray) -> np.ndarray:
+            p = to_params(start, {**fit.values, **dict(zip(pn, vec[:3]))})
+            th0, w0, x0_, v0 = w.y0
+            _, th = simulate(p, w, (th0 + vec[3], w0 + vec[4], x0_, v0))
+            return ((th - w.theta) / sth)[w.fit_mask]
+
+        x0 = np.array([max(fit.values["L_eq"], l_min * 1.01), fit.values["pivot_damping"],
+                       fit.values["pivot_coulomb"], 0.0, 0.0])
+        lo = np.array([l_min, 0.0, 0.0, -0.05, -0.5])
+        hi = np.array([100.0, 1.0, 1.0, 0.05, 0.5])
+        scale = np.array([0.01, 1e-4, 1e-4, 1e-3, 1e-2])
+        res = _solve(pend_res, x0, lo, hi, scale)
+        nfev += res.nfev + res.njev * len(x0)
+        fit.values.update(dict(zip(pn, res.x[:3])))
+        fit.std.update(dict(zip(pn, _std(res, 5)[:3])))
+        fit.residual_rms["decay_theta_quanta"] = float(np.sqrt(np.mean(res.fun**2)))
+        w.y0 = (w.y0[0] + res.x[3], w.y0[1] + res.x[4], w.y0[2], w.y0[3])
+    fit.evaluations = nfev
+    return fit, ws
+
+
+def validate(p: RigParams, ws: Sequence[Window]) -> dict[str, Any]:
+    """The model ``p`` on the held-out data: RMS and max error in x [m] and theta [rad], and the traces."""
+    ex: list[np.ndarray] = []
+    eth: list[np.ndarray] = []
+    traces = []
+    for w in ws:
+        if w.kind == "cart" and not w.holdout:
+            continue
+        x, th = simulate(p, w)
+        keep = np.ones(w.x.size, bool) if w.kind == "cart" else ~w.fit_mask
+        ex.append((x - w.x)[keep])
+        eth.append((th - w.theta)[keep])
+        traces.append((w, x, th, keep))
+    if not ex:
+        return {"windows": 0}
+    e_x, e_th = np.concatenate(ex), np.concatenate(eth)
+    return {"windows": len(traces), "samples": int(e_x.size), "x_rms_m": float(np.sqrt(np.mean(e_x**2))),
+            "x_max_m": float(np.max(np.abs(e_x))), "theta_rms_rad": float(np.sqrt(np.mean(e_th**2))),
+            "theta_max_rad": float(np.max(np.abs(e_th))), "_traces": traces}
