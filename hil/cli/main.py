@@ -12,11 +12,11 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from hil.cli import bench, check, design, faults, plot, run, sim
+from hil.cli import bench, check, design, faults, identify, plot, run, sim
 from hil.cli.args import EXIT_USAGE, Parser, run_with_closed_pipe_ok
 from hil.errors import HilError
 
-SUBCOMMANDS = (design, sim, run, faults, bench, check, plot)
+SUBCOMMANDS = (design, sim, run, faults, bench, check, identify, plot)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,10 +1,11 @@
 """The grey-box fit: the rig's own nonlinear physics (:class:`firmware_sim.plant.Plant`) against the record.
 
 The record is cut into windows; each is simulated from the state at its start (position and angle from a
-cubic through the counts around it; the two speeds are unknowns of the fit, multiple shooting) under the recorded commands, each acting from its own stamp, and compared
-with the encoder counts. Residuals are in units of the quantisation noise (resolution / sqrt(12)) against
-the count's centre, the unbiased reading of a floored count: a model as good as the encoders gives an RMS
-of about 1. scipy's ``least_squares`` (trust region, bounds, soft-L1 loss) fits, in three stages:
+cubic through the counts around it; the two speeds are unknowns of the fit: multiple shooting) under the
+recorded commands, each acting from its own stamp, and compared with the encoder counts. Residuals are in
+units of the quantisation noise (resolution / sqrt(12)) against the count's centre, the unbiased reading
+of a floored count: a model as good as the encoders gives an RMS of about 1. scipy's ``least_squares``
+(trust region, bounds, soft-L1 loss) fits, in three stages:
 
 1. the pendulum's frequency and decay from the free swing, read off its zero crossings and peaks;
 2. the cart: total moving mass, force per volt, total viscous damping, Coulomb friction and the stiction
@@ -43,8 +44,11 @@ DECAY_MIN_S = 3.0
 HOLDOUT_EVERY = 4
 DECAY_FIT_FRACTION = 0.7
 Z95 = 1.96
-MAX_ITERATIONS = 12
-MODEL_STEP_S = 1e-3  # RK4 step of the model (the rig simulator itself takes 0.25 ms)
+MAX_ITERATIONS = 20
+ROBUST_SCALE = 20.0  # quanta: residuals beyond it count linearly, not squared (soft-L1)
+VERBOSE = 0
+MODEL_STEP_S = 5e-4  # RK4 step of the model (the rig simulator takes 0.25 ms; stick/slip is decided per step)
+MAX_FIT_WINDOWS = 14  # cart windows fitted, spread evenly over the record (the fit's cost is their simulation)
 
 
 @dataclass
@@ -63,6 +67,7 @@ class Window:
     t: np.ndarray
     fit_mask: np.ndarray
     holdout: bool = False
+    at_rest: bool = False
 
 
 @dataclass
@@ -165,7 +170,8 @@ def windows(rec: Record, p: RigParams) -> list[Window]:
         else:
             holdout = k_cart % HOLDOUT_EVERY == HOLDOUT_EVERY - 1
             k_cart += 1
-        out.append(Window(kind, a, (th0, w0, x0, v0), volt0, events, x[idx], th[idx], t[idx], fit_mask, holdout))
+        out.append(Window(kind, a, (th0, w0, x0, v0), volt0, events, x[idx], th[idx], t[idx], fit_mask, holdout,
+                          at_rest=v0 == 0.0 and w0 == 0.0))
     if not any(w.kind == "cart" for w in out):
         raise RecordError("no stretch where the cart moved: nothing to identify the cart from")
     return out
@@ -213,6 +219,7 @@ def simulate(p: RigParams, w: Window, y0: tuple[float, float, float, float] | No
         np.ndarray, np.ndarray]:
     """(x [m], theta [rad]) the model ``p`` gives at the window's samples, from its initial state."""
     th0, w0, x0, v0 = (float(v) for v in (y0 or w.y0))
+    p = replace(p, drive=replace(p.drive, L=0.0))  # L/R ~ 70 us: the current follows the voltage within a step
     stop = p.track.length / 2
     plant = Plant(p, theta0=th0, x0=max(-0.999 * stop, min(0.999 * stop, x0)), max_step=MODEL_STEP_S)
     s = plant.s
@@ -286,28 +293,47 @@ def cart_ratios(rec: Record, start: RigParams) -> dict[str, float]:
             "coulomb/fpv": max(float(coef[2]), 0.0), "stiction_excess/fpv": 0.0}
 
 
-def _block_sparsity(ws: Sequence[Window], n_global: int) -> Any:
-    """Which residuals each unknown moves: the globals all; a window's own two initial speeds only its rows
-    (so finite differences perturb every window's speeds in one evaluation)."""
-    from scipy.sparse import lil_matrix
+def _grouped_jacobian(fun: Any, groups: list[np.ndarray], steps: np.ndarray, hi: np.ndarray,
+                      owners: dict[int, np.ndarray]) -> Any:
+    """A forward-difference Jacobian of ``fun`` that perturbs each group of unknowns in one evaluation
+    (a window's own initial speeds move only its own residuals, so all windows' go together)."""
+    cache: dict[bytes, np.ndarray] = {}
 
-    rows = [int(w.fit_mask.sum()) for w in ws]
-    nw = len(ws)
-    m = lil_matrix((sum(rows), n_global + 2 * nw), dtype=int)
-    m[:, :n_global] = 1
-    r0 = 0
-    for k, n in enumerate(rows):
-        m[r0:r0 + n, n_global + k] = 1
-        m[r0:r0 + n, n_global + nw + k] = 1
-        r0 += n
-    return m
+    def f(x: np.ndarray) -> np.ndarray:
+        key = x.tobytes()
+        if key not in cache:
+            cache.clear()
+            cache[key] = fun(x)
+        return cache[key]
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        f0 = f(x)
+        J = np.zeros((f0.size, x.size))
+        for g in groups:
+            h = steps[g] * np.maximum(1.0, np.abs(x[g]))
+            h = np.where(x[g] + h > hi[g], -h, h)
+            xp = x.copy()
+            xp[g] += h
+            df = fun(xp) - f0
+            if g.size == 1:
+                J[:, g[0]] = df / h[0]
+            else:  # each column keeps only the rows it owns: those that moved, by the block structure
+                for i, hi_ in zip(g, h):
+                    J[:, i] = np.where(owners[int(i)], df / hi_, 0.0)
+        return J
+
+    return f, jac
 
 
 def _solve(fun: Any, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, scale: np.ndarray, *,
-           steps: np.ndarray | float = 1e-4, sparsity: Any = None) -> Any:
+           steps: np.ndarray, groups: list[np.ndarray] | None = None,
+           owners: dict[int, np.ndarray] | None = None) -> Any:
+    """Bounded, robust (soft-L1, 3 quanta) trust-region least squares with a grouped FD Jacobian."""
     x0 = np.clip(x0, lo + 1e-9 * scale, hi - 1e-9 * scale)
-    return least_squares(fun, x0, bounds=(lo, hi), x_scale=scale, loss="soft_l1", f_scale=3.0, diff_step=steps,
-                         xtol=1e-5, ftol=1e-5, max_nfev=MAX_ITERATIONS, jac_sparsity=sparsity)
+    groups = groups or [np.array([i]) for i in range(x0.size)]
+    f, jac = _grouped_jacobian(fun, groups, steps, hi, owners or {})
+    return least_squares(f, x0, jac=jac, bounds=(lo, hi), x_scale="jac", loss="soft_l1", f_scale=ROBUST_SCALE,
+                         xtol=1e-6, ftol=1e-6, max_nfev=MAX_ITERATIONS, tr_solver="exact", verbose=VERBOSE)
 
 
 def _std(res: Any, n_params: int) -> np.ndarray:
@@ -330,6 +356,9 @@ def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
     sx, sth = sigmas(start)
     g = start.cartpole.g
     cart_ws = [w for w in ws if w.kind == "cart" and not w.holdout]
+    if len(cart_ws) > MAX_FIT_WINDOWS:
+        pick = np.unique(np.linspace(0, len(cart_ws) - 1, MAX_FIT_WINDOWS).round().astype(int))
+        cart_ws = [cart_ws[i] for i in pick]
     decay_ws = [w for w in ws if w.kind == "decay"]
     guess = combinations(start)
     fit = Fit(values=dict(guess), std={k: math.nan for k in guess})
@@ -357,7 +386,9 @@ def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
         out = []
         for k, w in enumerate(cart_ws):  # each window's cart and swing speed at its start are unknowns too
             th0, w0, x0_, v0 = w.y0
-            x, _ = simulate(p, w, (th0, w0 + vec[5 + nw + k], x0_, v0 + vec[5 + k]))
+            # a window that starts at rest (a constant count) stays so: its speeds are known to be 0
+            dv, dw = (0.0, 0.0) if w.at_rest else (vec[5 + k], vec[5 + nw + k])
+            x, _ = simulate(p, w, (th0, w0 + dw, x0_, v0 + dv))
             out.append(((x - w.x) / sx)[w.fit_mask])
         return np.concatenate(out)
 
@@ -367,8 +398,18 @@ def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
     hi = np.concatenate([[1e3, 1e3, 1e3, 10.0, 10.0], np.full(nw, 0.3), np.full(nw, 2.0)])
     scale = np.concatenate([[0.5, 0.1, 1.0, 0.1, 0.1], np.full(nw, 0.005), np.full(nw, 0.05)])
     steps = np.concatenate([[1e-4, 1e-4, 1e-4, 1e-3, 5e-3], np.full(2 * nw, 1e-4)])
-    res = _solve(cart_res, x0, lo, hi, scale, steps=steps, sparsity=_block_sparsity(cart_ws, 5))
-    nfev += res.nfev + res.njev * 7
+    owners: dict[int, np.ndarray] = {}
+    r0 = 0
+    total = sum(int(w.fit_mask.sum()) for w in cart_ws)
+    for k, w in enumerate(cart_ws):
+        n = int(w.fit_mask.sum())
+        own = np.zeros(total, bool)
+        own[r0:r0 + n] = True
+        owners[5 + k] = owners[5 + nw + k] = own
+        r0 += n
+    groups = [np.array([i]) for i in range(5)] + [np.arange(5, 5 + nw), np.arange(5 + nw, 5 + 2 * nw)]
+    res = _solve(cart_res, x0, lo, hi, scale, steps=steps, groups=groups, owners=owners)
+    nfev += res.nfev + res.njev * len(groups)
     fit.values.update(cart_values(res.x))
     for k, w in enumerate(cart_ws):
         w.y0 = (w.y0[0], w.y0[1] + res.x[5 + nw + k], w.y0[2], w.y0[3] + res.x[5 + k])
@@ -400,8 +441,8 @@ def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
         lo = np.array([l_min, 0.0, 0.0, -0.05, -0.5])
         hi = np.array([100.0, 1.0, 1.0, 0.05, 0.5])
         scale = np.array([0.01, 1e-4, 1e-4, 1e-3, 1e-2])
-        res = _solve(pend_res, x0, lo, hi, scale)
-        nfev += res.nfev + res.njev * len(x0)
+        res = _solve(pend_res, x0, lo, hi, scale, steps=np.full(5, 1e-4))
+        nfev += res.nfev + res.njev * 5
         fit.values.update(dict(zip(pn, res.x[:3])))
         fit.std.update(dict(zip(pn, _std(res, 5)[:3])))
         fit.residual_rms["decay_theta_quanta"] = float(np.sqrt(np.mean(res.fun**2)))
