@@ -52,12 +52,24 @@ def register(sub: Any) -> argparse.ArgumentParser:
                    help="soft travel limit [m] (default: the smaller of 0.25 and limits.x_max)")
     s.add_argument("--t-max", type=positive, default=60.0, help="time limit of the experiments [s] (default 60)")
     s.add_argument("--decay", type=number_in(3.0, 60.0, " s"), default=8.0, help="free decay to record [s]")
+    s.add_argument("--amplitudes", type=_amplitudes, default=(1.5, 3.0, 4.5), metavar="V,V,...",
+                   help="voltage step amplitudes, each run both ways (default 1.5,3,4.5; at most --v-max)")
     s.add_argument("--trace", metavar="FILE", help="write the experiments' frames (.log, .blf, ...; --from reads it)")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.add_argument("--plot", metavar="FILE.png", help="plot the held-out data against the identified model")
     s.add_argument("--quiet", action="store_true", help="no progress on stderr")
     s.set_defaults(func=cmd_identify)
     return s
+
+
+def _amplitudes(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.replace(",", " ").split())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected voltages separated by commas, got {text!r}") from None
+    if not values or not all(0 < v < 1e3 for v in values):
+        raise argparse.ArgumentTypeError(f"expected positive voltages, got {text!r}")
+    return values
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -112,7 +124,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
                 raise HilError(f"--x-max {args.x_max:g} m is not inside the end stops (+-{start.track.length / 2:g} m)")
             limits["x_max"] = args.x_max
         safety = Safety.from_params(start, **limits)
-        segments = plan(start, safety, decay=args.decay)
+        segments = plan(start, safety, decay=args.decay, amplitudes=args.amplitudes)
         stop = install_stop_signals()
         progress = Progress(sys.stderr, enabled=False if args.quiet else None)
         if truth is not None:

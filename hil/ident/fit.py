@@ -47,8 +47,8 @@ Z95 = 1.96
 MAX_ITERATIONS = 20
 ROBUST_SCALE = 20.0  # quanta: residuals beyond it count linearly, not squared (soft-L1)
 VERBOSE = 0
-MODEL_STEP_S = 5e-4  # RK4 step of the model (the rig simulator takes 0.25 ms; stick/slip is decided per step)
-MAX_FIT_WINDOWS = 14  # cart windows fitted, spread evenly over the record (the fit's cost is their simulation)
+MODEL_STEP_S = 1e-3  # RK4 step of the model (the rig simulator takes 0.25 ms; stick/slip is decided per step)
+MAX_FIT_WINDOWS = 10  # cart windows fitted, spread evenly over the record (the fit's cost is their simulation)
 
 
 @dataclass
