@@ -5,7 +5,10 @@
   their ``__init__``);
 - ``hil.control`` imports neither python-can nor cantools, directly or through another module of ours;
 - ``firmware_sim`` imports nothing of ``hil`` beyond protocol, transport, timing, params, errors and
-  ``cli.args``, directly or through another module of ours.
+  ``cli.args``, directly or through another module of ours;
+- ``hil.ident`` (identification) sits beside ``hil.app``: it may use the rig's physics (``firmware_sim``)
+  and the node, never ``hil.app``, ``hil.cli``, ``hil.suites`` or the controller (``hil.control`` beyond
+  its angle helpers and loaned records); nothing below it imports it.
 
 Imports under ``if TYPE_CHECKING:`` are left out: they never run.
 """
@@ -145,6 +148,24 @@ def test_the_rig_uses_only_the_lower_layers_of_hil(module):
 
     needed = {m for m in reachable(GRAPH, module) if m.startswith("hil")}
     assert all(allowed(m) for m in needed), sorted(m for m in needed if not allowed(m))
+
+
+IDENT_MAY_NOT_USE = ("hil.app", "hil.cli", "hil.suites", "hil.control.controller", "hil.control.design",
+                     "hil.control.estimator")
+
+
+@pytest.mark.parametrize("module", sorted(m for m in GRAPH if m == "hil.ident" or m.startswith("hil.ident.")))
+def test_identification_uses_the_physics_and_the_node_but_no_app_cli_or_controller(module):
+    needed = {m for m in reachable(GRAPH, module) if m.startswith("hil")}
+    bad = sorted(m for m in needed if any(m == b or m.startswith(b + ".") for b in IDENT_MAY_NOT_USE))
+    assert not bad, bad
+
+
+@pytest.mark.parametrize("module", sorted(m for m in GRAPH if m.split(".")[0] == "firmware_sim"
+                                          or m.split(".")[:2] in (["hil", "control"], ["hil", "node"],
+                                                                  ["hil", "protocol"], ["hil", "transport"])))
+def test_nothing_below_identification_imports_it(module):
+    assert not any(m == "hil.ident" or m.startswith("hil.ident.") for m in reachable(GRAPH, module))
 
 
 # -- the checks themselves find what they look for --------------------------------------------------

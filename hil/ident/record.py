@@ -106,8 +106,6 @@ def read_traces(paths: Sequence[str | Path], codec: Codec | None = None) -> Reco
         try:
             with can.LogReader(str(p)) as reader:
                 messages.extend(reader)
-        except ValueError as err:  # an unknown suffix
-            raise RecordError(f"{path}: cannot read as a CAN trace: {err}") from None
-        except Exception as err:  # each reader raises its own kinds on a malformed file
+        except Exception as err:  # an unknown suffix, or each reader's own kinds on a malformed file
             raise RecordError(f"{path}: not a readable CAN trace ({type(err).__name__}: {err})") from None
     return check_usable(from_messages(messages, codec), ", ".join(str(p) for p in paths))

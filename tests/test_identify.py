@@ -1,0 +1,203 @@
+"""``hil identify``: safe experiments on a hidden simulated rig, a grey-box fit that recovers it, offline the same.
+
+The simulated rig's parameters (TRUE) are never shown to the identifier: it sees frames through the codec
+and ``RigInterface`` only, and starts from a deliberately wrong START (cart mass, friction, motor constant
+and pendulum inertia all tens of percent off). m and l are START's, as on a real rig (weighed, balanced).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import uuid
+
+import can
+import pytest
+
+from hil import params
+from hil.cli.main import main
+from hil.ident.experiments import Safety, plan
+from hil.ident.fit import combinations
+from hil.ident.record import read_traces
+from hil.ident.session import run_lockstep, run_on_bus
+from hil.transport import BusOptions
+
+TRUE_TOML = """base = "default"
+name = "hidden-rig"
+[cartpole]
+coulomb = 0.4
+stiction = 0.6
+pivot_damping = 0.0005
+pivot_coulomb = 0.0005
+"""
+START_TOML = """base = "default"
+name = "start-guess"
+[cartpole]
+M = 0.8
+b = 2.0
+J = 0.005
+coulomb = 0.1
+[drive]
+Kt = 0.0095
+Ke = 0.0095
+"""
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("identify")
+    (d / "true.toml").write_text(TRUE_TOML)
+    (d / "start.toml").write_text(START_TOML)
+    return d
+
+
+@pytest.fixture(scope="module")
+def online(files):
+    """One identification of the hidden rig, lock-step, with its trace and JSON summary."""
+    import contextlib
+    import io
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = main(["identify", "--sim-params", str(files / "true.toml"), "--params", str(files / "start.toml"),
+                     "-o", str(files / "rig.toml"), "--trace", str(files / "ident.log"), "--json", "--quiet"])
+    return code, json.loads(out.getvalue())
+
+
+def test_the_identified_rig_is_the_hidden_one_within_the_stated_tolerances(online, files):
+    code, s = online
+    assert code == 0
+    err = s["recovery_error_pct"]
+    start, true = combinations(params.load(str(files / "start.toml"))), combinations(params.load(str(files /
+                                                                                                     "true.toml")))
+    assert abs(start["M_total"] / true["M_total"] - 1) > 0.2  # START really was wrong
+    assert abs(start["force_per_volt"] / true["force_per_volt"] - 1) > 0.2 and start["coulomb"] < 0.3 * true["coulomb"]
+    for key in ("M_total", "force_per_volt", "b_total", "coulomb"):
+        assert abs(err[key]) < 15.0, (key, err[key])
+    assert abs(err["pendulum_frequency"]) < 2.0
+    assert abs(err["L_eq"]) < 2.0
+    # the motion itself fixes the ratios to the force per volt much tighter than the absolute scale
+    r = s["ratios_per_fpv"]
+    assert r["M_total/fpv"]["value"] == pytest.approx(true["M_total"] / true["force_per_volt"], rel=0.02)
+    assert r["b_total/fpv"]["value"] == pytest.approx(true["b_total"] / true["force_per_volt"], rel=0.02)
+    # the stiction above the Coulomb friction is found from the slow ramps
+    assert s["identified"]["stiction_excess"]["value"] == pytest.approx(0.2 * (1 + err["force_per_volt"] / 100),
+                                                                        rel=0.2)
+    assert s["validation"]["windows"] >= 3 and s["validation"]["x_rms_m"] < 2e-3
+    assert s["validation"]["theta_rms_rad"] < 0.02
+
+
+def test_the_output_file_is_a_parameter_file_with_confidence_intervals(online, files):
+    text = (files / "rig.toml").read_text()
+    assert text.count("+-") >= 8 and "not separable" in text
+    p = params.load(str(files / "rig.toml"))
+    true = params.load(str(files / "true.toml"))
+    got, want = combinations(p), combinations(true)
+    assert got["force_per_volt"] == pytest.approx(want["force_per_volt"], rel=0.15)
+    assert p.encoders == true.encoders and p.cartpole.m == true.cartpole.m
+    from hil.control.design import make_design
+
+    assert make_design(p, kind="voltage", rate=1000.0) is not None  # hil design --params rig.toml takes it
+
+
+def test_the_experiments_stayed_inside_their_limits(online):
+    _, s = online
+    e = s["experiments"]
+    safety = Safety.from_params(params.load("default"))
+    assert e["ended"] == "complete"
+    assert e["max_abs_x_m"] <= safety.x_max and e["max_abs_voltage_v"] <= safety.v_max
+    assert e["max_swing_rad"] <= safety.swing_max
+    assert e["rig_seconds"] <= 60.0
+
+
+def test_offline_on_the_recorded_trace_gives_the_same_result_as_online(online, files, capsys):
+    _, s = online
+    code = main(["identify", "--from", str(files / "ident.log"), "--params", str(files / "start.toml"), "--json",
+                 "--compare", str(files / "true.toml")])
+    assert code == 0
+    off = json.loads(capsys.readouterr().out)
+    for key, v in s["identified"].items():
+        assert off["identified"][key]["value"] == pytest.approx(v["value"], rel=1e-9, abs=1e-12), key
+
+
+def _hidden_rig() -> params.RigParams:
+    return params.load("default", ["cartpole.coulomb=0.3"])
+
+
+def test_a_breach_of_the_soft_travel_limit_ends_in_0_v_and_disable():
+    start = params.load("default")
+    safety = Safety(x_max=0.05, guard=0.99)  # a 4.5 V step runs past 5 cm before the guard can end it
+    s = run_lockstep(_hidden_rig(), start, safety, segments=plan(start, safety, amplitudes=(4.5,))[2:3])
+    assert "soft limit" in s.experiments.reason
+    assert not s.rig.driver.enabled and s.rig.driver.output() == 0.0
+    after = s.record.t_cmd >= s.experiments.log[-1][0]
+    assert after.any() and not s.record.enable[after].any() and (s.record.voltage[after] == 0).all()
+
+
+def test_ctrl_c_mid_experiment_is_a_safe_stop():
+    start = params.load("default")
+    calls = []
+
+    def stop_after_3_s() -> bool:
+        calls.append(1)
+        return len(calls) > 3000
+
+    s = run_lockstep(_hidden_rig(), start, Safety.from_params(start), should_stop=stop_after_3_s)
+    assert s.experiments.reason == "interrupted" and 2.9 < s.rig_seconds < 3.2
+    assert not s.rig.driver.enabled and s.rig.driver.output() == 0.0
+
+
+def test_no_encoder_data_stops_the_experiments_on_a_bus():
+    start = params.load("default")
+    s = run_on_bus(start, Safety.from_params(start), BusOptions.virtual(f"ident-{uuid.uuid4().hex}"))
+    assert "encoder data older" in s.experiments.reason
+    assert s.rig_seconds < 2.0
+    assert s.record.t_cmd.size == 0 or not s.record.enable.any()
+
+
+def test_a_trace_of_a_short_run_is_refused(tmp_path, online, files):
+    short = tmp_path / "short.log"
+    with can.LogReader(str(files / "ident.log")) as reader, can.Logger(str(short)) as logger:
+        for k, m in enumerate(reader):
+            if k > 500:
+                break
+            logger.on_message_received(m)
+    with pytest.raises(Exception, match="encoder samples"):
+        read_traces([short])
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["identify", "-o", "x.toml"], "exactly one source"),
+        (["identify", "--sim-params", "default", "--from", "a.log", "-o", "x.toml"], "exactly one source"),
+        (["identify", "--from", "no-such-file.log", "-o", "{d}/x.toml"], "no such file"),
+        (["identify", "--from", "{d}/garbage.log", "-o", "{d}/x.toml"], "not a readable CAN trace"),
+        (["identify", "--from", "{d}/short.log", "-o", "{d}/x.toml"], "encoder samples"),
+        (["identify", "--sim-params", "default", "-o", "{d}/x.txt"], "unknown file type"),
+        (["identify", "--sim-params", "nope", "-o", "{d}/x.toml"], "neither a preset"),
+        (["identify", "--sim-params", "default"], "nothing to write"),
+    ],
+)
+def test_bad_input_exits_2_with_one_clear_line(argv, message, tmp_path, capsys):
+    (tmp_path / "garbage.log").write_text("this is not a candump log\n(12.5) can0 12#zz\n")
+    with can.Logger(str(tmp_path / "short.log")) as logger:
+        logger.on_message_received(can.Message(timestamp=1.0, arbitration_id=0x110, data=bytes(8)))
+    code = main([a.replace("{d}", str(tmp_path)) for a in argv])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_the_plan_is_within_the_voltage_limit_and_covers_both_directions():
+    start = params.load("default")
+    safety = Safety.from_params(start, v_max=3.0)
+    segs = plan(start, safety)
+    names = [s.name for s in segs]
+    assert {"ramp+", "ramp-", "prbs", "swing"} <= set(names)
+    assert any(n.startswith("step+") for n in names) and any(n.startswith("step-") for n in names)
+    for seg in segs:
+        for k in range(200):
+            t = seg.duration * k / 200
+            assert abs(seg.program(t, 0.0, 0.0)) <= 3.0 + 1e-9 or seg.name == "prbs"
+    assert math.isclose(sum(s.duration for s in segs), sum(s.duration for s in plan(start, safety)))
