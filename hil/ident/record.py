@@ -1,9 +1,13 @@
 """What an identification works from: the encoder samples and motor commands, as decoded CAN frames.
 
 Online and offline runs take the same path: the frames (``can.Message``, stamped on the run's clock) go
-through the codec into a :class:`Record`; :func:`read_traces` reads them back from any file python-can's
-``LogReader`` reads (``.log``, ``.asc``, ``.blf``, ``.trc``, ...). Stamps are rounded to the microsecond,
-what a candump ``.log`` keeps, so a recorded trace gives the same record as the live run.
+through the codec into a :class:`Record`. Its time base is the encoder node's own sample clock: sample k is
+at (its unwrapped 8-bit counter) x the DBC's EncoderSample period, and each command sits after the sample
+its SampleRef names by its measured latency (at most one period). A real encoder samples on its own crystal;
+the arrival stamps carry the bus's and the host's jitter (and, against a simulated rig on a host too busy to
+run it in real time, a rig whose time runs slower than the wall clock). :func:`read_traces` reads them
+back from any file python-can's ``LogReader`` reads (``.log``, ``.asc``, ``.blf``, ``.trc``, ...). Stamps
+are rounded to the microsecond, what a candump ``.log`` keeps, so a trace gives the same record as the run.
 """
 
 from __future__ import annotations
@@ -64,26 +68,68 @@ class Record:
 def from_messages(messages: Iterable[can.Message], codec: Codec | None = None) -> Record:
     """The record of ``messages``: frames of ours that decode; every other frame is skipped."""
     codec = codec or default_codec()
-    samples: list[tuple[float, int, int]] = []
-    cmds: list[tuple[float, float, bool]] = []
+    samples: list[tuple[float, int, int, int]] = []
+    cmds: list[tuple[float, float, bool, int]] = []
     status: list[tuple[float, float]] = []
     for msg in messages:
         rec, _ = codec.classify(msg)
         t = round(float(msg.timestamp), 6)
         if isinstance(rec, EncoderSample):
-            samples.append((t, rec.cart_count, rec.pend_count))
+            samples.append((t, rec.cart_count, rec.pend_count, rec.counter))
         elif isinstance(rec, MotorCommand):
-            cmds.append((t, rec.voltage, rec.enable))
+            cmds.append((t, rec.voltage, rec.enable, rec.sample_ref))
         elif isinstance(rec, DriverStatus):
             status.append((t, rec.current))
     samples.sort(key=lambda s: s[0])
     cmds.sort(key=lambda c: c[0])
-    s = np.array(samples, dtype=float).reshape(-1, 3)
-    c = np.array(cmds, dtype=float).reshape(-1, 3)
+    period = codec.period("EncoderSample")
+    t_s, kept, tau = _sample_clock(samples, period)
+    s = np.array([samples[i][:3] for i in kept], dtype=float).reshape(-1, 3)
+    c = np.array([_command_time(cmd, t_s, tau, [samples[i][3] for i in kept], period) + cmd[1:3]
+                  for cmd in cmds], dtype=float).reshape(-1, 3)
+    order = np.argsort(c[:, 0], kind="stable")
+    c = c[order]
     st = np.array(status, dtype=float).reshape(-1, 2)
-    return Record(t_sample=s[:, 0], cart_count=s[:, 1].astype(np.int64), pend_count=s[:, 2].astype(np.int64),
+    return Record(t_sample=tau, cart_count=s[:, 1].astype(np.int64), pend_count=s[:, 2].astype(np.int64),
                   t_cmd=c[:, 0], voltage=c[:, 1], enable=c[:, 2].astype(bool), t_status=st[:, 0],
                   current=st[:, 1])
+
+
+def _sample_clock(samples: list[tuple[float, int, int, int]], period: float) -> tuple[np.ndarray, list[int],
+                                                                                        np.ndarray]:
+    """(arrival stamps, indices kept, encoder-clock times [s]): repeats and late frames (a counter step of
+    0 or over half the range) are dropped; the first sample's arrival is the clock's origin."""
+    kept: list[int] = []
+    n_total = 0
+    steps: list[int] = []
+    last = None
+    for i, smp in enumerate(samples):
+        if last is not None:
+            step = (smp[3] - last) % 256
+            if step == 0 or step > 128:
+                continue
+            n_total += step
+        kept.append(i)
+        steps.append(n_total)
+        last = smp[3]
+    t_arr = np.array([samples[i][0] for i in kept], dtype=float)
+    t0 = t_arr[0] if t_arr.size else 0.0
+    return t_arr, kept, np.round(t0 + np.array(steps, dtype=float) * period, 6)
+
+
+def _command_time(cmd: tuple[float, float, bool, int], t_arr: np.ndarray, tau: np.ndarray, counters: list[int],
+                  period: float) -> tuple[float]:
+    """A command's time on the encoder clock: after the newest sample with its SampleRef that had arrived
+    by its stamp, by the latency between the two stamps (0..one period)."""
+    if not t_arr.size:
+        return (cmd[0],)
+    j = int(np.searchsorted(t_arr, cmd[0], side="right")) - 1
+    for k in range(j, max(-1, j - 256), -1):
+        if counters[k] == cmd[3]:
+            return (round(float(tau[k] + min(max(cmd[0] - t_arr[k], 0.0), period)), 6),)
+    if j < 0:  # before the first sample
+        return (round(float(tau[0] - (t_arr[0] - cmd[0])), 6),)
+    return (round(float(tau[j] + min(max(cmd[0] - t_arr[j], 0.0), period)), 6),)
 
 
 def check_usable(rec: Record, source: str) -> Record:

@@ -81,6 +81,7 @@ class Progress:
 
 
 def _cycle_body(ri: RigInterface, exp: Experiments, now: float) -> None:
+    """One cycle: read, the programme's command, write it naming the newest sample it answers (SampleRef)."""
     r = ri.read(now)
     theta = x = None
     if r.sample is not None:
@@ -88,7 +89,7 @@ def _cycle_body(ri: RigInterface, exp: Experiments, now: float) -> None:
         x = enc.cart_sign * (r.sample.cart_count + 0.5) * enc.cart_m_per_count + enc.cart_offset_m
         theta = enc.pend_sign * (r.sample.pend_count + 0.5) * enc.pend_rad_per_count + enc.pend_offset_rad
     v, en = exp.update(now, x, theta, driver_fault=driver_fault(r.status))
-    ri.write(now, v, en)
+    ri.write(now, v, en, ri.last_sample.counter if ri.last_sample is not None else 0)
 
 
 def run_lockstep(true_p: RigParams, start: RigParams, safety: Safety, *, rate: float = 1000.0,
