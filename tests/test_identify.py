@@ -130,7 +130,7 @@ def test_a_breach_of_the_soft_travel_limit_ends_in_0_v_and_disable():
     s = run_lockstep(_hidden_rig(), start, safety, segments=plan(start, safety, amplitudes=(4.5,))[2:3])
     assert "soft limit" in s.experiments.reason
     assert not s.rig.driver.enabled and s.rig.driver.output() == 0.0
-    after = s.record.t_cmd >= s.experiments.log[-1][0]
+    after = s.record.t_cmd >= s.experiments.log[-1][0] - 1e-4  # the record's clock is the encoder's
     assert after.any() and not s.record.enable[after].any() and (s.record.voltage[after] == 0).all()
 
 

@@ -80,6 +80,11 @@ class Progress:
             self.stream.flush()
 
 
+def _last_ref(ri: RigInterface) -> int:
+    """The counter of the newest sample taken: the SampleRef of a command (0 before any)."""
+    return ri.last_sample.counter if ri.last_sample is not None else 0
+
+
 def _cycle_body(ri: RigInterface, exp: Experiments, now: float) -> None:
     """One cycle: read, the programme's command, write it naming the newest sample it answers (SampleRef)."""
     r = ri.read(now)
@@ -89,7 +94,7 @@ def _cycle_body(ri: RigInterface, exp: Experiments, now: float) -> None:
         x = enc.cart_sign * (r.sample.cart_count + 0.5) * enc.cart_m_per_count + enc.cart_offset_m
         theta = enc.pend_sign * (r.sample.pend_count + 0.5) * enc.pend_rad_per_count + enc.pend_offset_rad
     v, en = exp.update(now, x, theta, driver_fault=driver_fault(r.status))
-    ri.write(now, v, en, ri.last_sample.counter if ri.last_sample is not None else 0)
+    ri.write(now, v, en, _last_ref(ri))
 
 
 def run_lockstep(true_p: RigParams, start: RigParams, safety: Safety, *, rate: float = 1000.0,
@@ -132,7 +137,7 @@ def run_lockstep(true_p: RigParams, start: RigParams, safety: Safety, *, rate: f
             t = clock.now()
             while (due := rig.next_due()) <= t + 1e-12:
                 rig.tick(due)
-            ri.write(t, 0.0, False)
+            ri.write(t, 0.0, False, _last_ref(ri))
             rig.poll(t)
             clock.sleep_until(t + period)
     finally:
@@ -176,7 +181,7 @@ def run_on_bus(start: RigParams, safety: Safety, bus: BusOptions, *, rate: float
     finally:
         exp.stop(clock.now(), "time limit")
         for _ in range(STOP_FRAMES):
-            ri.write(clock.now(), 0.0, False)
+            ri.write(clock.now(), 0.0, False, _last_ref(ri))
             time.sleep(period)
         if progress is not None:
             progress.close()
