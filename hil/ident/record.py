@@ -85,8 +85,9 @@ def from_messages(messages: Iterable[can.Message], codec: Codec | None = None) -
     period = codec.period("EncoderSample")
     t_s, kept, tau = _sample_clock(samples, period)
     s = np.array([samples[i][:3] for i in kept], dtype=float).reshape(-1, 3)
-    c = np.array([_command_time(cmd, t_s, tau, [samples[i][3] for i in kept], period) + cmd[1:3]
-                  for cmd in cmds], dtype=float).reshape(-1, 3)
+    counters = [samples[i][3] for i in kept]
+    c = np.array([_command_time(cmd, t_s, tau, counters, period) + cmd[1:3] for cmd in cmds],
+                 dtype=float).reshape(-1, 3)
     order = np.argsort(c[:, 0], kind="stable")
     c = c[order]
     st = np.array(status, dtype=float).reshape(-1, 2)
