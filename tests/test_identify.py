@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 import uuid
 
 import can
@@ -201,3 +202,35 @@ def test_the_plan_is_within_the_voltage_limit_and_covers_both_directions():
             t = seg.duration * k / 200
             assert abs(seg.program(t, 0.0, 0.0)) <= 3.0 + 1e-9 or seg.name == "prbs"
     assert math.isclose(sum(s.duration for s in segs), sum(s.duration for s in plan(start, safety)))
+
+
+@pytest.mark.realtime
+def test_the_experiments_run_against_a_rig_on_a_bus_in_real_time():
+    """The bus path against the simulated rig in a thread (``firmware-sim`` does the same in its own
+    process: docs/identify.md): the short programme completes, the rig ends disabled at 0 V."""
+    import threading
+
+    from firmware_sim.rig import Rig, run_realtime
+    from hil.timing import RealClock
+    from hil.transport import FrameIO, open_bus
+
+    ch = f"ident-rt-{uuid.uuid4().hex}"
+    clock = RealClock()
+    io = FrameIO(open_bus(BusOptions.virtual(ch)), time_source=clock.now)
+    rig = Rig(_hidden_rig(), io, theta0=math.pi, t0=clock.now())
+    done = threading.Event()
+    th = threading.Thread(target=run_realtime, args=(rig, clock), kwargs={"should_stop": done.is_set}, daemon=True)
+    th.start()
+    start = params.load("default")
+    safety = Safety.from_params(start, stale=0.3)  # this VM freezes for 100+ ms at times
+    try:
+        s = run_on_bus(start, safety, BusOptions.virtual(ch), rate=500.0,
+                       segments=plan(start, safety, amplitudes=(3.0,), decay=3.0)[2:])
+        time.sleep(0.1)
+    finally:
+        done.set()
+        th.join(2)
+        io.shutdown()
+    assert s.experiments.reason == "complete", s.experiments.reason
+    assert s.experiments.max_abs_x <= safety.x_max
+    assert not rig.driver.enabled and rig.driver.output() == 0.0
