@@ -201,7 +201,7 @@ def test_the_plan_is_within_the_voltage_limit_and_covers_both_directions():
         for k in range(200):
             t = seg.duration * k / 200
             assert abs(seg.program(t, 0.0, 0.0)) <= 3.0 + 1e-9 or seg.name == "prbs"
-    assert math.isclose(sum(s.duration for s in segs), sum(s.duration for s in plan(start, safety)))
+    assert all(s.duration > 0 for s in segs) and sum(s.duration for s in segs) + 0.5 < safety.t_max
 
 
 @pytest.mark.realtime

@@ -26,6 +26,7 @@ from hil.timing import RealClock, SimClock, run_fixed_rate
 from hil.transport import BusOptions, open_frame_io
 
 STOP_FRAMES = 3  # disabled 0 V commands sent at the end, one per period
+RECENTRE_MARGIN_S = 1.0  # the loop runs this much (twice) past t_max: the programme's own limit ends it first
 
 
 @dataclass
@@ -148,9 +149,6 @@ def run_lockstep(true_p: RigParams, start: RigParams, safety: Safety, *, rate: f
     wall = time.perf_counter() - wall0
     return Session(collector.messages, from_messages(collector.messages, codec), exp,
                    rig_seconds=clock.now(), wall_seconds=wall, rig=rig)
-
-
-RECENTRE_MARGIN_S = 1.0
 
 
 def run_on_bus(start: RigParams, safety: Safety, bus: BusOptions, *, rate: float = 1000.0,
