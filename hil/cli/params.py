@@ -41,6 +41,7 @@ UNITS: dict[str, dict[str, str]] = {
         "watchdog": "s without a valid command",
         "counter_max_gap": "-, largest accepted step of the command's 4-bit counter",
         "current_limit": "A (0 = unlimited)",
+        "update_period": "s, the power stage's PWM update (a command acts at the next one)",
     },
     "encoders": {
         "cart_m_per_count": "m/count",
@@ -57,16 +58,25 @@ UNITS: dict[str, dict[str, str]] = {
         "x_max": "m, safe stop beyond (inside the end stops)",
         "catch_angle": "rad, balancing starts within",
         "stale_time": "s, older encoder data is a fault",
+        "hold_force": "N, the most a resting cart's dry friction is trusted to hold (stuck-encoder watch)",
     },
     "control": {
         "q": "-, LQR Q diagonal on [theta, theta_dot, x, x_dot]",
         "r": "-, LQR R",
         "rate": "Hz, control loop",
         "input": "force, acceleration or voltage (hil run needs voltage)",
+        "compute_latency": "s, lock-step timing: the command leaves this long after its sample was read",
+        "friction": "observer, feedforward or none: the friction compensation (docs/friction.md)",
     },
     "estimator": {
         "force_noise": "N, process noise std per sample",
         "meas_noise_scale": "-, measurement noise in multiples of the quantisation noise",
+        "disturbance_drift": "N/sqrt(s), how fast the observer's force on the cart may wander",
+    },
+    "bus": {
+        "bitrate": "bit/s, lock-step frame timing",
+        "load": "-, share of the bus a foreign node's frames take (0 = none)",
+        "load_id": "-, their 11-bit ID (0x100 wins over every frame of ours)",
     },
 }
 
