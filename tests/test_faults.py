@@ -489,3 +489,37 @@ def test_a_stop_signal_ends_firmware_sim_with_exit_0_and_its_report(sig: signal.
     out = json.loads(res.stdout)
     assert out["stopped_by"] == sig.name and out["seconds"] < 30
     assert out["sent"]["EncoderSample"] > 1000
+
+
+# -- the table on the sweep engine -------------------------------------------------------------------------
+def test_the_fault_table_gives_the_same_rows_serially_and_on_two_workers():
+    from hil.suites.faults import scenario_specs, table_row
+    from hil.sweep.backends import Pool, Serial
+    from hil.sweep.engine import map_rows
+
+    picked = tuple(sc for sc in SCENARIOS if sc.label in ("no fault", "stuck encoder", "motor driver fault"))
+    specs = scenario_specs("default", seed=1, scenarios=picked)
+    serial = [table_row(r) for r in map_rows(Serial(), specs)]
+    pool = Pool(2)
+    try:
+        parallel = [table_row(r) for r in map_rows(pool, specs)]
+    finally:
+        pool.close()
+    assert serial == parallel
+    assert [r["fault"] for r in serial] == [sc.label for sc in picked]
+    assert all(r["error"] is None and r["ok"] for r in serial)
+    # the engine's row is the scenario's row as run_scenario gives it
+    direct = {k: v for k, v in row("stuck encoder").items()}
+    assert {k: v for k, v in serial[1].items() if k != "error"} == direct
+
+
+def test_the_fault_kind_runs_the_rig_set_on_the_rig_alone():
+    from hil.suites.faults import scenario_specs
+    from hil.sweep.execute import run_one
+
+    sc = next(s for s in SCENARIOS if s.label == "no fault")
+    spec = scenario_specs("default", rig_set=("cartpole.coulomb=0.5", "cartpole.stiction=0.65"), scenarios=(sc,))[0]
+    r = run_one(spec)
+    assert r["error"] is None and r["ok"] and r["outcome"] == "balanced"
+    assert r["frames_on_bus"] != row("no fault")["frames_on_bus"] or r["max_abs_x_before_stop_m"] != row(
+        "no fault")["max_abs_x_before_stop_m"]

@@ -1,13 +1,23 @@
-"""``hil faults``: every fault scenario in lock-step, with its outcome.
+"""``hil faults``: every fault scenario in lock-step, with its outcome, on the sweep engine.
 
-SIGINT or SIGTERM ends it after the rows that finished: printed, marked partial, exit 0."""
+The scenarios are runs of the sweep kind ``fault`` (:func:`hil.suites.faults.scenario_specs`): in this
+process by default, on ``--workers N`` local processes or on the Dask cluster at ``--scheduler``; the rows
+are the same. SIGINT or SIGTERM ends it after the rows that finished: printed in the table's order, marked
+partial, exit 0 (pool workers ended by PID, Dask futures cancelled)."""
 
 from __future__ import annotations
 
 import argparse
 from typing import Any
 
-from hil.cli.args import EXIT_NOT_BALANCED, EXIT_OK, add_params_arguments, dumps_json, params_from_args
+from hil.cli.args import (
+    EXIT_NOT_BALANCED,
+    EXIT_OK,
+    add_params_arguments,
+    dumps_json,
+    int_in,
+    params_from_args,
+)
 from hil.cli.progress import Progress, add_progress_arguments, progress_wanted
 from hil.cli.signals import Interrupted, stop_signals
 
@@ -16,8 +26,15 @@ def register(sub: Any) -> argparse.ArgumentParser:
     """Add ``faults`` to ``hil``'s subparsers."""
     fa = sub.add_parser("faults", help="run every fault scenario in lock-step and print the outcome table")
     add_params_arguments(fa)
+    fa.add_argument("--rig-set", dest="rig_overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="change the simulated rig alone (the design keeps --params/--set; repeatable)")
+    fa.add_argument("--ideal-timing", action="store_true", help="no bus timing: frames and commands act at once")
     fa.add_argument("--seed", type=int, default=1, help="random seed of the faults")
     fa.add_argument("--json", action="store_true", help="machine-readable rows")
+    where = fa.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int_in(1, 1024), default=1,
+                       help="local worker processes (default 1: in this process; the rows are the same)")
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask distributed scheduler")
     add_progress_arguments(fa)
     fa.set_defaults(func=cmd_faults)
     return fa
@@ -25,26 +42,40 @@ def register(sub: Any) -> argparse.ArgumentParser:
 
 def cmd_faults(args: argparse.Namespace) -> int:
     """``hil faults``: exit 0 when every scenario ended as a safe rig must (or a signal stopped it), 1 otherwise."""
-    from hil.control.design import make_design
-    from hil.suites.faults import SCENARIOS, markdown, run_scenario
+    from hil.suites.faults import SCENARIOS, markdown, scenario_specs, table_row
+    from hil.sweep.backends import make_backend
+    from hil.sweep.execute import check_runs, run_one
 
-    p = params_from_args(args)
-    rows: list[dict[str, Any]] = []
+    params_from_args(args)
+    specs = scenario_specs(args.params, tuple(args.overrides), tuple(args.rig_overrides), seed=args.seed,
+                           ideal_timing=args.ideal_timing)
+    check_runs(specs)
+    done: dict[str, dict[str, Any]] = {}
     stopped_by = None
+    backend = None
     with stop_signals() as flag:
         try:
-            design = make_design(p, kind="voltage")
+            with flag.held():  # the pool's PIDs are known before a signal can end the command
+                backend = make_backend(args.workers, args.scheduler)
             with Progress("hil faults", len(SCENARIOS), enabled=progress_wanted(args)) as progress:
-                for sc in SCENARIOS:
-                    progress.step(sc.label)
-                    rows.append(run_scenario(p, design, sc, seed=args.seed))
+                progress.update(0, SCENARIOS[0].label)
+                for row in backend.rows(run_one, specs):
+                    done[row["run"]] = row
+                    running = next((sc.label for s, sc in zip(specs, SCENARIOS) if s.run_id not in done), "")
+                    progress.update(len(done), running)
         except Interrupted:
             stopped_by = flag.name
+        finally:
+            if backend is not None:
+                backend.close()
         flag.finish()  # from here on a signal only lets the output complete
-        not_run = [sc.label for sc in SCENARIOS[len(rows):]]
+        rows = [table_row({"fault": sc.label, **done[s.run_id]}) for s, sc in zip(specs, SCENARIOS)
+                if s.run_id in done]
+        not_run = [sc.label for s, sc in zip(specs, SCENARIOS) if s.run_id not in done]
         if args.json:
             print(dumps_json({"rows": rows, "partial": stopped_by is not None, "interrupted_by": stopped_by,
-                              "not_run": not_run}))
+                              "not_run": not_run, "rig_set": list(args.rig_overrides), "set": list(args.overrides),
+                              "params": args.params, "ideal_timing": args.ideal_timing}))
         else:
             print(markdown(rows))
             if stopped_by:
@@ -52,4 +83,4 @@ def cmd_faults(args: argparse.Namespace) -> int:
                       f"not run: {', '.join(not_run)}")
     if stopped_by:
         return EXIT_OK
-    return EXIT_OK if all(r["ok"] and r["records_complete"] for r in rows) else EXIT_NOT_BALANCED
+    return EXIT_OK if all(not r.get("error") and r["ok"] and r["records_complete"] for r in rows) else EXIT_NOT_BALANCED

@@ -3,6 +3,9 @@
 ``hil faults`` runs every scenario and prints the table in docs/faults.md (``--json`` for machines).
 For each run it checks that nothing was lost from the records: the CAN trace holds exactly the frames
 the two sides put on the bus, and the telemetry has one row per cycle.
+
+Each scenario is a :class:`hil.sweep.spec.RunSpec` of the run kind ``fault`` (:func:`scenario_specs`), so
+the table runs on any sweep backend (serial, a local pool, Dask) with the same rows.
 """
 
 from __future__ import annotations
@@ -18,9 +21,12 @@ import can
 import numpy as np
 
 from firmware_sim.faults import parse_fault
+from hil import params as params_mod
 from hil.app.sim import SimConfig, SimResult, run_sim
 from hil.control.design import Design
 from hil.params import RigParams
+from hil.sweep.execute import _design, run_kind
+from hil.sweep.spec import RunSpec
 
 FAULT_AT = 2.0  # s: every fault starts here, after the catch has settled
 
@@ -72,13 +78,18 @@ def _zero_volt_time(t: np.ndarray, applied: np.ndarray, after: float) -> float |
     return float(t[last + 1]) if last + 1 < t.size else None
 
 
-def run_scenario(p: RigParams, design: Design, sc: Scenario, *, seed: int = 1) -> dict[str, Any]:
-    """Run one scenario and return its row (outcome, stop and 0 V times after the fault, frames)."""
+def run_scenario(p: RigParams, design: Design, sc: Scenario, *, seed: int = 1, rig_params: RigParams | None = None,
+                 ideal_timing: bool = False) -> dict[str, Any]:
+    """Run one scenario and return its row (outcome, stop and 0 V times after the fault, frames).
+
+    ``rig_params``: the simulated rig when it differs from ``p`` (``--rig-set``); ``ideal_timing``: frames
+    and commands without bus timing."""
     faults = [parse_fault(s) for s in sc.specs]
     with tempfile.TemporaryDirectory() as tmp:
         trace = Path(tmp) / "trace.log"
         res: SimResult = run_sim(p, design, SimConfig(duration=sc.duration, theta0=0.2, seed=seed, faults=faults,
-                                                      trace=str(trace)))
+                                                      trace=str(trace), rig_params=rig_params,
+                                                      ideal_timing=ideal_timing))
         in_trace = _trace_counts(trace)
     s = res.summary
     tel = res.node.telemetry.array()
@@ -116,6 +127,42 @@ def run_scenario(p: RigParams, design: Design, sc: Scenario, *, seed: int = 1) -
     }
 
 
+ROW_COLUMNS = ("fault", "spec", "expected", "outcome", "ok", "stop_after_ms", "zero_volts_after_ms",
+               "max_abs_theta_before_stop_rad", "max_abs_x_before_stop_m", "end_stop_impacts", "injected",
+               "controller_dropped", "rig_dropped", "samples_lost", "frames_on_bus", "frames_in_trace",
+               "telemetry_rows", "cycles", "records_complete")
+
+
+@run_kind("fault", ROW_COLUMNS)
+def run_fault_kind(spec: RunSpec) -> dict[str, Any]:
+    """The run kind ``fault``: :func:`run_scenario` of the scenario ``spec`` describes (its label and
+    expectation in ``options``, its fault specs in ``faults``) under the design of ``params`` + ``set_``,
+    on the rig of ``params`` + ``set_`` + ``rig_set``."""
+    opts = dict(spec.options)
+    sc = Scenario(str(opts["label"]), spec.faults, str(opts["expect"]), spec.duration)
+    p = params_mod.load(spec.params, spec.set_)
+    rig = params_mod.rig_override(p, spec.rig_set) if spec.rig_set else None
+    design = _design(spec.params, spec.set_, None, None, None)
+    return run_scenario(p, design, sc, seed=spec.seed, rig_params=rig,
+                        ideal_timing=bool(opts.get("ideal_timing", False)))
+
+
+def scenario_specs(params: str = "default", overrides: tuple[str, ...] = (), rig_set: tuple[str, ...] = (), *,
+                   seed: int = 1, ideal_timing: bool = False,
+                   scenarios: tuple[Scenario, ...] = SCENARIOS) -> list[RunSpec]:
+    """One ``fault`` run per scenario, in the table's order; every run has the table's one ``seed``."""
+    extra = (("ideal_timing", True),) if ideal_timing else ()
+    return [RunSpec(index=i, kind="fault", params=params, set_=tuple(overrides), rig_set=tuple(rig_set),
+                    faults=sc.specs, theta0=0.2, duration=sc.duration, seed=seed,
+                    options=(("expect", sc.expect), ("label", sc.label), *extra))
+            for i, sc in enumerate(scenarios)]
+
+
+def table_row(row: dict[str, Any]) -> dict[str, Any]:
+    """A sweep row as the table's row: the run's id, seed and wall time left out (``error`` stays)."""
+    return {k: v for k, v in row.items() if k not in ("run", "seed", "wall_s")}
+
+
 def _fmt_counts(d: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(d.items())) or "-"
 
@@ -131,6 +178,9 @@ def markdown(rows: list[dict[str, Any]]) -> str:
            "dropped by the controller | dropped by the rig | trace = bus, rows = cycles |",
            "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        if r.get("error"):
+            out.append(f"| {r.get('fault', r.get('run'))} | ERROR: {r['error']} | - | - | - | - | - | - | - |")
+            continue
         stop = "-" if r["stop_after_ms"] is None else f"{r['stop_after_ms']:.0f} ms"
         zero = "-" if r["zero_volts_after_ms"] is None else f"{r['zero_volts_after_ms']:.0f} ms"
         records = f"{r['frames_in_trace']} = {r['frames_on_bus']}, {r['telemetry_rows']} = {r['cycles']}"
