@@ -36,7 +36,7 @@ def run_kind(name: str, columns: tuple[str, ...]) -> Callable[[RunFn], RunFn]:
 
 
 # kinds that live in other modules: imported where a run needs them (a Dask worker imports nothing first)
-KIND_MODULES = {"fault": "hil.suites.faults"}
+KIND_MODULES = {"fault": "hil.suites.faults", "realism": "hil.suites.realism"}
 
 
 def kind_function(kind: str) -> RunFn:
