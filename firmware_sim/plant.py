@@ -565,5 +565,28 @@ class Plant:
             return
         n = max(1, math.ceil(dt / self.max_step - 1e-9))
         h = dt / n
+        s = self.s
+        if not (self._dry or s.at_stop):
+            # no joint can be held: the substeps of :meth:`_substep` in locals, the state written back once
+            # (or where the cart reaches an end stop, from where the general substeps go on)
+            step, x_stop = self._free_step, self.x_stop
+            y: Full = (s.theta, s.theta_dot, s.x, s.x_dot, s.current)
+            t = s.t
+            for k in range(n):
+                y = step(y, h, voltage, disturbance)
+                t += h
+                if not -x_stop < y[2] < x_stop:
+                    n -= k + 1
+                    break
+            else:
+                n = 0
+            s.theta, s.theta_dot, s.x, s.x_dot, s.current = y
+            s.t = t
+            s.stuck = s.pivot_stuck = False
+            i = y[4] if self.drive.L > 0 else (voltage - self.ke * y[3]) / self.drive.R
+            s.current_limited = self.i_limit > 0 and abs(i) >= self.i_limit
+            if n == 0 and -x_stop < y[2] < x_stop:
+                return
+            self._end_stops()
         for _ in range(n):
             self._substep(h, voltage, disturbance)

@@ -234,6 +234,12 @@ class FrozenEmfPlant(Plant):
     """The integrator before the current became an integrated state (3b948c3): exact exponential for i
     over each substep with the back-EMF frozen at the substep's start, the mean current as a constant force."""
 
+    def advance(self, dt: float, voltage: float, disturbance: float = 0.0) -> None:
+        """Its own substeps one at a time (the plant's frictionless advance runs the written-out step inline)."""
+        n = max(1, math.ceil(dt / self.max_step - 1e-9))
+        for _ in range(n):
+            self._substep(dt / n, voltage, disturbance)
+
     def _substep(self, h: float, voltage: float, disturbance: float) -> None:
         s, d = self.s, self.drive
         i_ss = quasi_static_current(d, voltage, s.x_dot)
@@ -440,3 +446,22 @@ def test_the_encoder_counts_are_the_floored_calibration_wrapped_at_the_dbc_width
     cart = wrap_signed(math.floor((x - enc.cart_offset_m) / (enc.cart_sign * enc.cart_m_per_count)))
     pend = wrap_signed(math.floor((theta - enc.pend_offset_rad) / (enc.pend_sign * enc.pend_rad_per_count)))
     assert to_counts(enc, x, theta) == (cart, pend)
+
+
+@settings(max_examples=60, deadline=None)
+@given(th=st.floats(-0.5, 0.5), w=st.floats(-3.0, 3.0), x=st.floats(-0.4, 0.4), v=st.floats(-3.0, 3.0),
+       voltage=st.floats(-24.0, 24.0), dt=st.floats(1e-5, 5e-3), inductance=st.sampled_from([0.0, 180e-6]),
+       limit=st.sampled_from([0.0, 2.0]))
+def test_one_advance_is_its_substeps_one_by_one_through_end_stop_impacts(th, w, x, v, voltage, dt, inductance, limit):
+    """The frictionless advance keeps the state in locals between substeps: the same numbers as substeps taken
+    one at a time, bit for bit, including a cart that hits an end stop and rests against it."""
+    p = rig(f"driver.current_limit={limit}", L=inductance)
+    one, many = Plant(p, theta0=th, x0=x), Plant(p, theta0=th, x0=x)
+    for pl in (one, many):
+        pl.s.theta_dot, pl.s.x_dot = w, v
+    for _ in range(30):
+        one.advance(dt, voltage)
+        n = max(1, math.ceil(dt / many.max_step - 1e-9))
+        for _ in range(n):
+            many._substep(dt / n, voltage, 0.0)
+        assert dataclasses.astuple(one.s) == dataclasses.astuple(many.s)
