@@ -178,11 +178,16 @@ def compile_free_step(c: Coefficients, fr: Friction, drive: Drive, i_limit: floa
     lim = i_limit
     sin, cos = math.sin, math.cos
 
+    last_h, last_phis = math.nan, ()  # the substep repeats: its factors are kept here, spared the call
+
     def step(y: Full, h: float, voltage: float, disturbance: float) -> Full:
+        nonlocal last_h, last_phis
         th, w, x, v, i = y
         hh2 = 0.5 * h
         if L > 0:
-            e2, p1h, ez, c1, c23, c4 = phis(h)
+            if h != last_h:
+                last_h, last_phis = h, phis(h)
+            e2, p1h, ez, c1, c23, c4 = last_phis
             hh = hh2 * p1h
         # stage 1
         if L == 0:

@@ -9,7 +9,8 @@ After a (re)start from a measurement the filter runs filterpy's full covariance 
 ``transient`` samples, so the velocities it cannot measure converge fast from a large initial
 uncertainty; then it switches to filterpy's steady-state form (``update_steadystate`` /
 ``predict_steadystate``) with the steady covariance and the full update's last gain (the design's
-Riccati gain where the covariance has converged; with a slow disturbance state not quite). The steady steps, x = F x + B u and x += K (z - H x), run in plain Python floats
+Riccati gain where the covariance has converged; with a slow disturbance state not quite). The steady
+steps, x = F x + B u and x += K (z - H x), run in plain Python floats
 (:func:`compile_steady`: the matrices written into the code once, zeros left out) instead of filterpy's
 numpy calls: a tenth of the cost, the same results to rounding (``float_path=False`` keeps filterpy's
 steady steps; the tests hold the two together). ``steady=False`` never switches.
