@@ -62,6 +62,19 @@ def test_the_feedforward_alternative_balances_too():
     assert s["second_half"]["voltage_reversals_per_s"] < MAX_REVERSALS_PER_S
 
 
+def test_a_design_that_knows_no_friction_balances_a_rig_that_has_it_without_a_false_fault():
+    """The issue's first finding: dry friction added to the rig alone (the design, as on a real rig, has no figure
+    for it) raised a false stuck fault. The disturbance observer allows for forces the design does not know, so a
+    cart that friction holds still is not taken for a frozen encoder."""
+    p = params.load("default")
+    rig = params.rig_override(p, ["cartpole.coulomb=0.5", "cartpole.stiction=0.65", "cartpole.pivot_damping=0.0024",
+                                  "cartpole.pivot_coulomb=0.0005", "driver.current_limit=4"])
+    s = run_sim(p, make_design(p), SimConfig(duration=30.0, theta0=0.2, rig_params=rig)).summary
+    assert s["faults"] == [] and s["balanced"], s["reason"]
+    assert s["second_half"]["max_abs_theta_rad"] < THETA_BAND
+    assert s["second_half"]["cart_peak_to_peak_m"] <= CART_PP[0.5]
+
+
 def stuck_fault_after(p: params.RigParams, at: float) -> float | None:
     """Seconds from freezing the encoder at ``at`` [s] to the controller's stuck fault (None: never)."""
     res = run_sim(p, make_design(p), SimConfig(duration=at + 0.5, faults=[parse_fault(f"stuck-encoder:at={at}")]))

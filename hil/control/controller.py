@@ -68,7 +68,10 @@ class Supervision:
     max_gated_in_row: int = 3
     hold_force: float = math.inf  # [N] a cart pushed harder than this that shows no count: stuck encoder
     force_per_volt: float = 0.0  # [N/V] the drive's force on a resting cart per volt
-    frictionless: bool = True  # the design's rig has no dry friction: a standstill is a frozen reading
+    # the design's rig has no dry friction and nothing compensates an unknown force on the cart: a standstill
+    # is a frozen reading. With the disturbance observer (the default) the design allows for forces it does
+    # not know, such as a real rig's unmeasured friction, which holds a live cart still: no fixed-point rule.
+    frictionless: bool = True
 
     @classmethod
     def from_params(cls, p: RigParams) -> Supervision:
@@ -86,7 +89,7 @@ class Supervision:
                    stale_time=lim.stale_time, v_limit=p.driver.v_limit, max_theta_rate=2.0 * omega_max,
                    max_x_rate=2.0 * v_max, theta_margin=3 * enc.pend_rad_per_count, x_margin=3 * enc.cart_m_per_count,
                    hold_force=max(lim.hold_force, 1.5 * cp.breakaway), force_per_volt=d.force_per_volt,
-                   frictionless=cp.breakaway == 0 and cp.pivot_coulomb == 0)
+                   frictionless=cp.breakaway == 0 and cp.pivot_coulomb == 0 and p.control.friction == "none")
 
 
 class Controller:
