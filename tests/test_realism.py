@@ -15,7 +15,7 @@ import pytest
 
 from firmware_sim.plant import Plant
 from hil import params
-from hil.suites.realism import ROWS, STICTION_RATIO, TARGETS, armature_current, specs_of, target_checks
+from hil.suites.realism import ROWS, STICTION_RATIO, TARGETS, armature_current, specs_of
 from hil.sweep.backends import Pool, Serial
 from hil.sweep.engine import map_rows
 from hil.sweep.execute import run_one
@@ -91,10 +91,14 @@ def test_a_short_run_of_the_friction_and_current_limit_rows_balances_within_the_
     assert friction["max_abs_current_a"] <= 10.0 / 2.6 * 1.2  # about the stall current at 10 V
 
 
-def test_a_design_told_the_rig_is_frictionless_takes_a_cart_held_by_friction_for_a_stuck_encoder():
+def test_a_design_told_the_rig_is_frictionless_balances_a_cart_held_by_friction_without_a_false_fault():
     r = run_one(specs_of([row_named("design frictionless")], duration=10.0)[0])
-    assert r["error"] is None and not r["balanced"] and r["fault_count"] >= 1 and "stuck" in r["first_fault"]
-    assert not all(target_checks(r, 0.01).values())
+    assert r["error"] is None and r["balanced"] and r["fault_count"] == 0
+
+
+def test_a_design_that_under_estimates_the_friction_twice_over_stops_on_its_hold_force():
+    r = run_one(specs_of([row_named("design 0.5 N, rig 1 N")], duration=10.0)[0])
+    assert r["error"] is None and not r["balanced"] and "hold" in r["first_fault"]
 
 
 def test_the_realism_rows_are_the_same_serially_and_on_two_workers():
