@@ -146,6 +146,12 @@ class Limits:
     catch_angle: float = 0.3
     stale_time: float = 0.02
     hold_force: float = 1.0  # [N] the most a resting cart's dry friction is trusted to hold (stuck-encoder watch)
+    # swing-up (docs/swing-up.md): the largest command [V], the longest swing [s], the cart's travel [m],
+    # the energy overshoot [fraction of 2 m g l above upright]; each breach is a fault
+    swing_voltage: float = 6.0
+    swing_time: float = 15.0
+    swing_x_max: float = 0.25
+    swing_energy: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -191,6 +197,27 @@ class Estimator:
 
 
 @dataclass(frozen=True)
+class SwingUpTuning:
+    """The swing-up law's tuning (docs/swing-up.md; used only with ``--swing-up``).
+
+    a_max [m/s^2]: the largest cart acceleration asked for (0: from the drive, :func:`swing_a_max`);
+    k [-]: energy gain on (E - E0) / (2 m g l); k_x [1/s^2], k_v [1/s]: cart centring; e0_margin [-]: the
+    target energy above upright as a fraction of 2 m g l; attempts: catches tried before a safe stop;
+    catch_rate [rad/s]: the rate bound of the hand-over when the design has no catch region;
+    a_margin [-]: the share of the resting cart's acceleration at limits.swing_voltage a_max defaults to.
+    """
+
+    a_max: float = 0.0
+    k: float = 6.0
+    k_x: float = 6.0
+    k_v: float = 3.0
+    e0_margin: float = 0.02
+    attempts: int = 3
+    catch_rate: float = 3.0
+    a_margin: float = 0.5
+
+
+@dataclass(frozen=True)
 class RigParams:
     """The whole parameter set of one rig."""
 
@@ -204,6 +231,7 @@ class RigParams:
     control: Control = field(default_factory=Control)
     estimator: Estimator = field(default_factory=Estimator)
     bus: Bus = field(default_factory=Bus)
+    swingup: SwingUpTuning = field(default_factory=SwingUpTuning)
 
 
 SECTIONS: dict[str, type] = {
@@ -216,6 +244,7 @@ SECTIONS: dict[str, type] = {
     "control": Control,
     "estimator": Estimator,
     "bus": Bus,
+    "swingup": SwingUpTuning,
 }
 INPUT_KINDS = ("force", "acceleration", "voltage")
 FRICTION_MODES = ("observer", "feedforward", "none")
@@ -358,6 +387,7 @@ def validate(p: RigParams) -> RigParams:
         raise ParamsError(f"limits.x_max ({p.limits.x_max} m) must be inside the end stops (+-{p.track.length / 2} m)")
     if p.limits.catch_angle > p.limits.theta_max:
         raise ParamsError("limits.catch_angle must not exceed limits.theta_max")
+    _validate_swing(p)
     if not 0.0 <= p.bus.load < 1.0:
         raise ParamsError(f"bus.load must be in [0, 1) (a share of the bus time), got {p.bus.load!r}")
     if not 0 <= p.bus.load_id <= 0x7FF:
@@ -365,6 +395,43 @@ def validate(p: RigParams) -> RigParams:
     if p.driver.counter_max_gap < 1 or p.driver.counter_max_gap > 14:
         raise ParamsError("driver.counter_max_gap must be in 1..14 (4-bit rolling counter)")
     return p
+
+
+def _validate_swing(p: RigParams) -> None:
+    """The swing-up's limits and tuning (docs/swing-up.md)."""
+    lim, su = p.limits, p.swingup
+    positive = {"limits.swing_voltage": lim.swing_voltage, "limits.swing_time": lim.swing_time,
+                "limits.swing_x_max": lim.swing_x_max, "limits.swing_energy": lim.swing_energy,
+                "swingup.k": su.k, "swingup.catch_rate": su.catch_rate, "swingup.a_margin": su.a_margin}
+    for key, value in positive.items():
+        if not value > 0:
+            raise ParamsError(f"{key} must be > 0, got {value!r}")
+    for key, value in (("swingup.a_max", su.a_max), ("swingup.k_x", su.k_x), ("swingup.k_v", su.k_v),
+                       ("swingup.e0_margin", su.e0_margin)):
+        if value < 0:
+            raise ParamsError(f"{key} must be >= 0, got {value!r}")
+    if su.attempts < 1:
+        raise ParamsError(f"swingup.attempts must be >= 1, got {su.attempts!r}")
+    if su.a_margin > 1:
+        raise ParamsError(f"swingup.a_margin must be in (0, 1], got {su.a_margin!r}")
+    if lim.swing_voltage > p.driver.v_limit:
+        raise ParamsError(f"limits.swing_voltage ({lim.swing_voltage} V) must not exceed driver.v_limit "
+                          f"({p.driver.v_limit} V)")
+    if lim.swing_x_max > lim.x_max:
+        raise ParamsError(f"limits.swing_x_max ({lim.swing_x_max} m) must not exceed limits.x_max ({lim.x_max} m)")
+    if su.e0_margin >= lim.swing_energy:
+        raise ParamsError(f"swingup.e0_margin ({su.e0_margin}) must be below limits.swing_energy "
+                          f"({lim.swing_energy}): the target would be a fault")
+
+
+def swing_a_max(p: RigParams) -> float:
+    """The swing-up's a_max [m/s^2]: ``swingup.a_max``, or when 0 the acceleration limits.swing_voltage gives
+    the cart at rest (drive force less the breakaway, over cart, rotor and pendulum mass) times a_margin."""
+    if p.swingup.a_max > 0:
+        return p.swingup.a_max
+    cp, d = p.cartpole, p.drive
+    force = p.limits.swing_voltage * d.force_per_volt - cp.breakaway
+    return max(0.0, p.swingup.a_margin * force / (cp.M + d.reflected_mass + cp.m))
 
 
 def from_mapping(data: Mapping[str, Any], *, source: str = "<mapping>") -> RigParams:

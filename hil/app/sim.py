@@ -36,6 +36,7 @@ from hil.app.outcome import controller_outcome, is_balanced, settle_time
 from hil.control.angles import wrap_angle
 from hil.control.controller import Controller, Mode, Supervision
 from hil.control.design import Design
+from hil.control.swingup import SwingUp
 from hil.node.control_node import ControlNode
 from hil.node.rig_io import DROPPED, RigInterface
 from hil.node.telemetry import percentiles_us
@@ -67,6 +68,7 @@ class SimConfig:
     switch_interval: float | None = None  # real time: the GIL hand-off [s] (None: RIG_THREAD_SWITCH_INTERVAL_S)
     ideal_timing: bool = False  # lock-step: frames arrive at once and commands act at once (no bus timing)
     rig_params: RigParams | None = None  # the simulated rig when it differs from the design's parameters
+    swing_up: bool = False  # the controller swings the pendulum up from hanging (docs/swing-up.md)
 
 
 @dataclass
@@ -190,7 +192,8 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     ctl_side: Any = timed.ctl_tx if timed is not None else ctl_io
     foreign_side: Any = timed.foreign_tx if timed is not None else foreign
     node = ControlNode(RigInterface(ctl_side, codec, p.encoders),
-                       Controller(design, Supervision.from_params(p), recover=cfg.recover),
+                       Controller(design, Supervision.from_params(p), recover=cfg.recover,
+                                  swing=SwingUp.from_params(p) if cfg.swing_up else None),
                        simulated_time=cfg.lockstep)
     period = 1.0 / cfg.rate
     truth = node.telemetry.truth
@@ -294,6 +297,8 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     summary["timing_model"] = timing_model(rp, cfg, timed)
     summary["sensor_to_actuator_delay_us"] = delay_summary(rig.command_delays)
     summary["rig_differences"] = params_mod.differences(p, rp)
+    if cfg.swing_up:
+        summary["swing_up"] = swing_summary(node, t0)
     return SimResult(node=node, rig=rig, timing=timing, summary=summary)
 
 
@@ -340,6 +345,21 @@ def timing_model(rp: RigParams, cfg: SimConfig, timed: _LockstepBus | None) -> d
             "pwm_update_period_s": rp.driver.update_period, "sample_lead_s": timed.lead,
             "frames_on_wire": sched.sent, "foreign_frames_on_wire": sched.foreign_sent,
             "bus_busy_fraction": sched.busy_time / span if span > 0 else 0.0}
+
+
+def swing_summary(node: ControlNode, t0: float) -> dict[str, Any]:
+    """The swing-up's phases, times from ``t0`` [s]: every swing-up start, each catch attempt (time and
+    outcome: balancing, fell), the balance start, the swing-up time (first start to the last balance start)
+    and the peak |x| [m] while swinging."""
+    ctl = node.ctl
+    start = ctl.swing_start
+    bal = ctl.balance_start if ctl.balance_start is not None and ctl.attempts else None
+    return {"start_s": start - t0 if start is not None else None,
+            "starts_s": [s - t0 for s in ctl.swing_starts],
+            "attempts": [{"t_s": a[0] - t0, "outcome": a[1]} for a in ctl.attempts],
+            "balance_start_s": bal - t0 if bal is not None else None,
+            "swing_up_time_s": bal - start if bal is not None and start is not None else None,
+            "peak_abs_x_m": ctl.swing_peak_x}
 
 
 def delay_summary(delays: list[float]) -> dict[str, float | int]:
@@ -392,6 +412,8 @@ def summarize(node: ControlNode, rig: Rig, timing: LoopTiming, *, sim_seconds: f
     if has_truth and bal.any():
         for name in ("theta", "theta_dot", "x", "x_dot"):
             err = tel[f"{name}_est"][bal] - tel[f"{name}_true"][bal]
+            if name == "theta":  # the truth counts whole turns (a swing-up may come up on the far side)
+                err = np.remainder(err + math.pi, 2.0 * math.pi) - math.pi
             est_err[name] = float(np.sqrt(np.mean(err**2)))
     settle = settle_time(t, theta)
     late = t >= t[-1] / 2 if t.size else np.zeros(0, dtype=bool)  # the second half: the cart has settled too

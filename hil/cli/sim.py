@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from typing import Any
 
 from firmware_sim.faults import add_fault_arguments, faults_from_args
@@ -41,6 +42,23 @@ def print_timing_and_rig(summary: dict[str, Any]) -> None:
         print(f"{'rig differs':22s} {diff['key']}: design {diff['design']!r}, rig {diff['rig']!r}")
 
 
+def print_swing_up(summary: dict[str, Any]) -> None:
+    """The swing-up's phases as text lines (nothing without --swing-up)."""
+    su = summary.get("swing_up")
+    if not su:
+        return
+
+    def at(v: float | None) -> str:
+        return "never" if v is None else f"{v:.3f} s"
+
+    print(f"{'swing_up_start':22s} {at(su['start_s'])}")
+    for i, a in enumerate(su["attempts"], 1):
+        print(f"{'catch ' + str(i):22s} {a['t_s']:.3f} s  {a['outcome']}")
+    print(f"{'balance_start':22s} {at(su['balance_start_s'])}")
+    print(f"{'swing_up_time':22s} {at(su['swing_up_time_s'])}")
+    print(f"{'swing_up_peak_abs_x':22s} {su['peak_abs_x_m']:.3f} m")
+
+
 def register(sub: Any) -> argparse.ArgumentParser:
     """Add ``sim`` to ``hil``'s subparsers."""
     s = sub.add_parser("sim", help="rig + controller in one process on python-can's virtual bus")
@@ -50,6 +68,13 @@ def register(sub: Any) -> argparse.ArgumentParser:
                    help="simulated seconds (default 5, at most a day)")
     s.add_argument("--theta0", type=finite, default=0.2, help="initial pendulum angle from upright [rad]")
     s.add_argument("--x0", type=finite, default=0.0, help="initial cart position [m]")
+    s.add_argument("--start", choices=("upright", "hanging"), default="upright",
+                   help="hanging: the pendulum starts at rest downwards, theta0 = pi + --perturbation "
+                        "(--theta0 is then ignored)")
+    s.add_argument("--perturbation", type=finite, default=1e-3, metavar="RAD",
+                   help="with --start hanging: the start's offset from hanging [rad] (default 0.001)")
+    s.add_argument("--swing-up", action="store_true",
+                   help="the controller swings the pendulum up from hanging and catches it (docs/swing-up.md)")
     s.add_argument("--lockstep", action="store_true", help="simulated clock: deterministic, as fast as the CPU")
     s.add_argument("--ideal-timing", action="store_true",
                    help="lock-step without bus timing: every frame arrives at once, commands act at once "
@@ -95,10 +120,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
     d = design_from_args(args, p, "voltage")
     rate = 1.0 / d.dt
     stop_reason = install_stop_signals()
-    cfg = SimConfig(duration=args.duration, theta0=args.theta0, x0=args.x0, rate=rate, lockstep=args.lockstep,
+    theta0 = math.pi + args.perturbation if args.start == "hanging" else args.theta0
+    cfg = SimConfig(duration=args.duration, theta0=theta0, x0=args.x0, rate=rate, lockstep=args.lockstep,
                     seed=args.seed, disturbance=args.disturbance, trace=args.trace, faults=faults,
                     hold=args.hold, recover=args.recover, ideal_timing=args.ideal_timing,
-                    rig_params=p_rig if p_rig is not p else None)
+                    rig_params=p_rig if p_rig is not p else None, swing_up=args.swing_up)
     result = run_sim(p, d, cfg, should_stop=lambda: bool(stop_reason))
     if stop_reason:
         result.summary["interrupted_by"] = stop_reason[0]
@@ -111,6 +137,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     print_summary(result.summary, args.json)
     if not args.json:
         print_timing_and_rig(result.summary)
+        print_swing_up(result.summary)
     if stop_reason:
         return EXIT_OK
     return EXIT_OK if result.summary["balanced"] else EXIT_NOT_BALANCED

@@ -6,6 +6,11 @@ what it must write. States:
     IDLE       bus up, no encoder data yet: 0 V, disabled
     ARMED      data fresh, waiting for |theta| < catch angle and |x| < x_max for catch_dwell, and (theta,
                theta_dot) inside the design's catch region when it has one: 0 V, disabled
+    SWING_UP   (only with a ``SwingUp``) pumping energy from hanging: the full-circle observer runs on
+               every sample, u = the energy law's voltage clamped to limits.swing_voltage, enabled; hands
+               over to BALANCING inside the catch region (angle and rate) after catch_dwell with the
+               Kalman filter seeded from the observer; a fall from BALANCING comes back here up to
+               ``attempts`` catches; the swing's time, travel and energy limits are faults
     BALANCING  u = -K x_hat plus the friction compensation, clamped to the driver limit, enabled
     STOPPED    asked to stop (end of run, SIGINT/SIGTERM): 0 V, disabled
     FAULT      a limit, stale data, a driver fault, bus errors or a foreign command: 0 V, disabled
@@ -27,6 +32,7 @@ from hil.control.design import Design
 from hil.control.estimator import StateEstimator
 from hil.control.interfaces import Command, Reading
 from hil.control.monitor import InnovationMonitor, SampleGate
+from hil.control.swingup import SwingObserver, SwingUp
 from hil.params import RigParams
 
 
@@ -43,6 +49,7 @@ class Mode(enum.IntEnum):
     BALANCING = 3
     STOPPED = 4
     FAULT = 5
+    SWING_UP = 6  # the heartbeat says ACTIVE: the motor is driven
 
 
 @dataclass(frozen=True)
@@ -93,7 +100,7 @@ class Controller:
     """LQR on a Kalman estimate, with the supervision state machine."""
 
     def __init__(self, design: Design, supervision: Supervision, *, auto_arm: bool = True,
-                 recover: bool = False) -> None:
+                 recover: bool = False, swing: SwingUp | None = None) -> None:
         if design.model.input != "voltage":
             raise ValueError(f"the controller drives a motor: it needs a voltage-input design, not "
                              f"{design.model.input}")
@@ -136,6 +143,13 @@ class Controller:
         self._resync = False  # set by catch_up: take the next sample without the innovation gate
         self.stage_times = (0.0, 0.0)  # the last timed update's (estimate + supervise, control + predict) [s]
         self.stage_end = 0.0  # the timer's reading at the end of the last timed update [s]
+        self.swing = swing
+        self.observer = SwingObserver(design.dt, swing.bandwidth) if swing is not None else None
+        self.swing_start: float | None = None  # the first swing-up start [s]
+        self.swing_starts: list[float] = []  # every entry into SWING_UP [s]
+        self.attempts: list[list] = []  # each catch: [time [s], outcome: "balancing" | "fell" | "lost"]
+        self.swing_peak_x = 0.0  # the largest |x| [m] while swinging
+        self._obs_time: float | None = None  # the observer's last sample time [s]
 
     # -- transitions -----------------------------------------------------------------------------
     def arm(self) -> None:
@@ -213,6 +227,9 @@ class Controller:
             age = math.inf if self.last_good_time is None else t - self.last_good_time
             self._fault(t, f"encoder data stale ({age * 1e3:.1f} ms > {self.sup.stale_time * 1e3:.0f} ms)", "stale")
             return
+        if (self.mode == Mode.SWING_UP or (self.mode == Mode.ARMED and self.swing is not None)) \
+                and self._supervise_swing(t, r):
+            return
         theta, theta_dot, x, _ = self.estimator.state
         if self.mode == Mode.ARMED:
             # Outside the catch angle the linear filter means nothing: restart it from each sample.
@@ -237,13 +254,103 @@ class Controller:
             return
         if self.sample_ok:
             theta, x = r.theta, r.x
-        if abs(theta) > self.sup.theta_max:
+        if abs(theta) > self.sup.theta_max and self.swing is not None:
+            self._fell(t, f"fell: |theta| = {abs(theta):.3f} rad > {self.sup.theta_max} rad")
+        elif abs(theta) > self.sup.theta_max:
             self._fault(t, f"angle limit: |theta| = {abs(theta):.3f} rad > {self.sup.theta_max} rad", "limit")
         elif abs(x) > self.sup.x_max:
             self._fault(t, f"cart limit: |x| = {abs(x):.3f} m > {self.sup.x_max} m", "limit")
         elif r.status is not None and (r.status.fault_latched or r.status.watchdog_tripped) and \
                 self.balance_start is not None and r.status_time is not None and r.status_time > self.balance_start:
             self._fault(t, "motor driver reports " + ("a fault" if r.status.fault_latched else "a watchdog trip"))
+
+    # -- swing-up ----------------------------------------------------------------------------------
+    def _start_swing(self, t: float) -> None:
+        """Enter SWING_UP (the observer keeps running: it is updated on every sample in every mode)."""
+        self.mode = Mode.SWING_UP
+        self.in_catch_since = None
+        if self.swing_start is None:
+            self.swing_start = t
+        self.swing_starts.append(t)
+
+    def _fell(self, t: float, why: str) -> None:
+        """A fall while balancing after a swing-up: back to SWING_UP, or a safe stop after the last attempt."""
+        if self.attempts and self.attempts[-1][1] == "balancing":
+            self.attempts[-1][1] = "fell"
+        assert self.swing is not None
+        if len(self.attempts) >= self.swing.attempts:
+            self._fault(t, f"swing-up: {len(self.attempts)} catch attempts failed (last: {why})")
+            return
+        self.balance_start = None
+        self._start_swing(t)
+
+    def _in_catch(self, theta: float, theta_dot: float, x: float) -> bool:
+        """(theta from upright, rate) inside the design's catch region, or |theta| < the catch angle and
+        |rate| < the swing's catch_rate; and the cart inside the swing's travel."""
+        assert self.swing is not None
+        region = self.design.catch
+        inside = region.inside(theta, theta_dot) if region is not None else \
+            abs(theta) < self.catch_angle and abs(theta_dot) < self.swing.catch_rate
+        return inside and abs(theta) < self.catch_angle and abs(x) < self.swing.x_max
+
+    def _supervise_swing(self, t: float, r: Reading) -> bool:
+        """ARMED -> SWING_UP when outside the catch region; SWING_UP's limits and hand-over to BALANCING.
+        False when ARMED inside the catch region: the ordinary arming decides."""
+        sw, obs = self.swing, self.observer
+        assert sw is not None and obs is not None
+        if not obs.initialised:
+            return True
+        th, th_dot = obs.theta_upright, obs.theta_dot
+        if self.mode == Mode.ARMED:
+            if not self._in_catch(th, th_dot, obs.x):
+                if self.sample_ok:
+                    self._start_swing(t)
+                return True
+            return False
+        if r.status is not None and (r.status.fault_latched or r.status.watchdog_tripped) and \
+                r.status_time is not None and r.status_time > self.swing_starts[-1]:
+            self._fault(t, "motor driver reports " + ("a fault" if r.status.fault_latched else "a watchdog trip"))
+            return True
+        self.swing_peak_x = max(self.swing_peak_x, abs(obs.x))
+        assert self.swing_start is not None
+        e = sw.energy_fraction(obs.theta, th_dot)
+        if t - self.swing_start > sw.time:
+            self._fault(t, f"swing-up time limit: {t - self.swing_start:.2f} s > {sw.time:g} s")
+        elif abs(obs.x) > sw.x_max:
+            self._fault(t, f"swing-up travel limit: |x| = {abs(obs.x):.3f} m > {sw.x_max:g} m")
+        elif e > sw.energy:
+            self._fault(t, f"swing-up energy limit: E = {e:.2f} x 2mgl above upright > {sw.energy:g}")
+        elif not self._in_catch(th, th_dot, obs.x):
+            self.in_catch_since = None
+        elif self.in_catch_since is None:
+            # inside: seed the Kalman filter from the observer; it runs from here on every sample
+            self.in_catch_since = t
+            self._seed_estimator(th, th_dot, obs.x, obs.x_dot)
+        elif t - self.in_catch_since >= self.sup.catch_dwell - 1e-9:
+            theta, theta_dot, x, _ = self.estimator.state
+            if self._in_catch(theta, theta_dot, x):
+                self.mode = Mode.BALANCING
+                self.balance_start = t
+                self.attempts.append([t, "balancing"])
+                self.innovations.reset()
+        return True
+
+    def _seed_estimator(self, theta: float, theta_dot: float, x: float, x_dot: float) -> None:
+        """Restart the Kalman filter at the observer's state (positions and velocities)."""
+        est = self.estimator
+        est.reset(theta, x)
+        est.kf.x[1, 0], est.kf.x[3, 0] = theta_dot, x_dot
+        est.state = (theta, theta_dot, x, x_dot)
+
+    def _observe(self, r: Reading) -> None:
+        """The full-circle observer takes an accepted sample (a lost one makes a longer step)."""
+        obs = self.observer
+        assert obs is not None and r.sample_time is not None
+        steps = 1
+        if self._obs_time is not None:
+            steps = max(1, round((r.sample_time - self._obs_time) / self.design.dt))
+        self._obs_time = r.sample_time
+        obs.update(r.theta, r.x, steps)
 
     def _innovation_gate(self, r: Reading, now: float | None) -> bool:
         """False for a sample far outside the filter's prediction once it runs.
@@ -288,7 +395,13 @@ class Controller:
                                                self.estimator.innovation_nis(r.theta, r.x),
                                                self.sup.force_per_volt * self.u)
         self.sample_ok = r.sample is not None and self._innovation_gate(r, now) and self.gate.accept(t, r.theta, r.x)
-        if self.sample_ok:
+        if self.sample_ok and self.observer is not None:
+            self._observe(r)
+        if self.sample_ok and self.mode == Mode.SWING_UP and self.in_catch_since is None:
+            # swinging far from upright the linear filter means nothing: it is seeded at the catch
+            self.last_sample_ref = r.sample.counter
+            self.last_good_time = r.sample_time
+        elif self.sample_ok:
             self.estimator.update(r.theta, r.x)
             self.last_sample_ref = r.sample.counter
             self.last_good_time = r.sample_time
@@ -296,7 +409,12 @@ class Controller:
             self.estimator.skip_update()
 
     def control(self) -> Command:
-        """u = -K x_hat, clamped to the driver limit, in BALANCING; 0 V, disabled otherwise."""
+        """u = -K x_hat, clamped to the driver limit, in BALANCING; the energy law in SWING_UP; 0 V, disabled
+        otherwise."""
+        if self.mode == Mode.SWING_UP and self.swing is not None and self.observer is not None:
+            o = self.observer
+            self.u = self.swing.command(o.theta, o.theta_dot, o.x, o.x_dot)
+            return Command(self.u, True, self.last_sample_ref)
         if self.mode != Mode.BALANCING:
             self.u = 0.0
             return Command(0.0, False, self.last_sample_ref)

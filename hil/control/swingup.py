@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from hil.params import CartPole, Drive
+from hil.params import CartPole, Drive, RigParams, swing_a_max
 
 
 def pivot_inertia(cp: CartPole) -> float:
@@ -154,3 +154,52 @@ class SwingObserver:
     def theta_upright(self) -> float:
         """The angle [rad] from the nearest upright, in [-pi, pi)."""
         return math.remainder(self.theta, 2.0 * math.pi)
+
+
+# the track guard keeps the cart inside this share of limits.swing_x_max: braking at a_max overshoots
+# the guard by what one control period and the drive's lag add, which must stay inside the limit
+GUARD_SHARE = 0.8
+
+
+@dataclass(frozen=True)
+class SwingUp:
+    """Everything the controller needs to swing up: the model it pumps with, the law's tuning and the limits.
+
+    voltage [V]: the largest command while swinging; time [s]: the longest swing (from the first
+    swing-up start); x_max [m]: the cart's travel while swinging (a breach is a fault; the guard keeps
+    inside GUARD_SHARE of it); energy [-]: the largest E above upright as a fraction of 2 m g l;
+    attempts: catches tried before a safe stop; catch_rate [rad/s]: the hand-over's rate bound when the
+    design has no catch region; bandwidth [rad/s]: the observer's.
+    """
+
+    cartpole: CartPole
+    drive: Drive
+    tuning: SwingTuning
+    voltage: float
+    time: float
+    x_max: float
+    energy: float
+    attempts: int = 3
+    catch_rate: float = 3.0
+    bandwidth: float = 60.0
+
+    @classmethod
+    def from_params(cls, p: RigParams) -> SwingUp:
+        """The swing-up of the design's parameters: ``limits.swing_*`` and the ``swingup`` section."""
+        su, lim = p.swingup, p.limits
+        tune = SwingTuning(a_max=swing_a_max(p), k=su.k, k_x=su.k_x, k_v=su.k_v,
+                           x_guard=GUARD_SHARE * lim.swing_x_max, e0_margin=su.e0_margin)
+        return cls(cartpole=p.cartpole, drive=p.drive, tuning=tune, voltage=min(lim.swing_voltage, p.driver.v_limit),
+                   time=lim.swing_time, x_max=lim.swing_x_max, energy=lim.swing_energy, attempts=su.attempts,
+                   catch_rate=su.catch_rate)
+
+    def command(self, theta: float, theta_dot: float, x: float, x_dot: float) -> float:
+        """The voltage [V] of the energy law in the state (theta absolute [rad], rates), clamped to ``voltage``."""
+        a = wanted_acceleration(self.cartpole, self.tuning, theta, theta_dot, x, x_dot)
+        v = voltage_for(self.cartpole, self.drive, a, theta, theta_dot, x_dot)
+        return max(-self.voltage, min(self.voltage, v)) if math.isfinite(v) else 0.0
+
+    def energy_fraction(self, theta: float, theta_dot: float) -> float:
+        """E above upright as a fraction of 2 m g l (0 upright at rest, -1 hanging at rest)."""
+        cp = self.cartpole
+        return energy(cp, theta, theta_dot) / (2.0 * cp.m * cp.g * cp.l)

@@ -15,7 +15,8 @@ from hil.node.telemetry import Telemetry
 from hil.protocol import Heartbeat, NodeState
 
 _NODE_STATE = {Mode.IDLE: NodeState.IDLE, Mode.ARMED: NodeState.ARMED, Mode.BALANCING: NodeState.ACTIVE,
-               Mode.STOPPED: NodeState.STOPPED, Mode.FAULT: NodeState.FAULT}
+               Mode.STOPPED: NodeState.STOPPED, Mode.FAULT: NodeState.FAULT,
+               Mode.SWING_UP: NodeState.ACTIVE}  # swinging up drives the motor: ACTIVE on the bus
 
 
 class ControlNode:
