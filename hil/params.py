@@ -208,10 +208,10 @@ class SwingUpTuning:
     """
 
     a_max: float = 0.0
-    k: float = 6.0
+    k: float = 20.0
     k_x: float = 6.0
     k_v: float = 3.0
-    e0_margin: float = 0.02
+    e0_margin: float = 0.08
     attempts: int = 3
     catch_rate: float = 3.0
     a_margin: float = 0.5
