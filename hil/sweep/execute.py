@@ -10,6 +10,7 @@ their own kinds with :func:`run_kind`.
 from __future__ import annotations
 
 import functools
+import math
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -21,7 +22,9 @@ RunFn = Callable[[RunSpec], dict[str, Any]]
 RUN_KINDS: dict[str, RunFn] = {}
 KIND_COLUMNS: dict[str, tuple[str, ...]] = {}
 NONDETERMINISTIC = ("wall_s",)  # columns that differ between two runs of the same spec
-SIM_OPTIONS = {"recover": bool, "hold": str, "rate": float, "q": list, "r": float, "ideal_timing": bool}
+SIM_OPTIONS = {"recover": bool, "hold": str, "rate": float, "q": list, "r": float, "ideal_timing": bool,
+               "start": str, "swing_up": bool}
+START_KINDS = ("upright", "hanging")  # option start: hanging makes theta0 the offset from hanging (pi + theta0)
 
 
 def run_kind(name: str, columns: tuple[str, ...]) -> Callable[[RunFn], RunFn]:
@@ -97,12 +100,14 @@ def sim_options(spec: RunSpec) -> dict[str, Any]:
         ok = isinstance(v, (int, float)) and not isinstance(v, bool) if want is float else isinstance(v, want)
         if not ok:
             raise ValueError(f"option {k}: expected {want.__name__}, got {v!r}")
+    if opts.get("start", "upright") not in START_KINDS:
+        raise ValueError(f"option start: one of {', '.join(START_KINDS)}, got {opts['start']!r}")
     return opts
 
 
 SIM_COLUMNS = ("balanced", "caught", "outcome", "final_mode", "reason", "settle_time_s", "max_abs_theta_rad",
                "max_abs_x_m", "final_theta_rad", "final_x_m", "max_abs_voltage_v", "end_stop_impacts",
-               "fault_count", "first_fault", "cycles")
+               "fault_count", "first_fault", "cycles", "swing_up_time_s", "catch_attempts", "swing_peak_abs_x_m")
 
 
 @run_kind("sim", SIM_COLUMNS)
@@ -118,12 +123,14 @@ def run_sim_kind(spec: RunSpec) -> dict[str, Any]:
     q = tuple(float(v) for v in opts["q"]) if "q" in opts else None
     design = _design(spec.params, spec.set_, opts.get("rate"), q, opts.get("r"))
     p = params_mod.load(spec.params, spec.set_)
-    cfg = SimConfig(duration=spec.duration, theta0=spec.theta0, x0=spec.x0, rate=1.0 / design.dt, lockstep=True,
+    theta0 = math.pi + spec.theta0 if opts.get("start") == "hanging" else spec.theta0
+    cfg = SimConfig(duration=spec.duration, theta0=theta0, x0=spec.x0, rate=1.0 / design.dt, lockstep=True,
                     seed=spec.seed, disturbance=spec.disturbance, faults=[parse_fault(f) for f in spec.faults],
                     hold=opts.get("hold", "off"), recover=bool(opts.get("recover", False)),
                     rig_params=params_mod.rig_override(p, spec.rig_set) if spec.rig_set else None,
-                    ideal_timing=bool(opts.get("ideal_timing", False)))
+                    ideal_timing=bool(opts.get("ideal_timing", False)), swing_up=bool(opts.get("swing_up", False)))
     res = run_sim(p, design, cfg)
+    su = res.summary.get("swing_up") or {}
     s = res.summary
     caught = res.node.ctl.balance_start is not None
     return {
@@ -142,6 +149,9 @@ def run_sim_kind(spec: RunSpec) -> dict[str, Any]:
         "fault_count": len(s["faults"]),
         "first_fault": s["faults"][0]["reason"] if s["faults"] else "",
         "cycles": s["cycles"],
+        "swing_up_time_s": su.get("swing_up_time_s"),
+        "catch_attempts": len(su["attempts"]) if su else None,
+        "swing_peak_abs_x_m": su.get("peak_abs_x_m"),
     }
 
 
