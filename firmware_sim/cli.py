@@ -7,6 +7,7 @@ Exit codes: 0 normal end, 2 usage or configuration errors (bad parameters, a bus
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -45,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_params_arguments(p)
     p.add_argument("--theta0", type=finite, default=0.0, help="initial angle from upright [rad]")
     p.add_argument("--x0", type=finite, default=0.0, help="initial cart position [m]")
+    p.add_argument("--start", choices=("upright", "hanging"), default="upright",
+                   help="hanging: the pendulum starts at rest downwards, at pi + --perturbation (--theta0 ignored)")
+    p.add_argument("--perturbation", type=finite, default=1e-3, metavar="RAD",
+                   help="with --start hanging: the start's offset from hanging [rad] (default 0.001)")
     p.add_argument("--duration", type=positive, default=None, help="seconds to run (default: until SIGINT)")
     p.add_argument("--seed", type=int, default=0, help="random seed (disturbances)")
     p.add_argument("--disturbance", type=non_negative, default=0.0, help="random force on the cart, std [N]")
@@ -90,7 +95,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"firmware-sim: error: {err}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        rig = Rig(p, io, theta0=args.theta0, x0=args.x0, disturbance_std=args.disturbance, seed=args.seed,
+        theta0 = math.pi + args.perturbation if args.start == "hanging" else args.theta0
+        rig = Rig(p, io, theta0=theta0, x0=args.x0, disturbance_std=args.disturbance, seed=args.seed,
                   t0=clock.now(), faults=faults, hold=args.hold)
     except ValueError as err:
         io.shutdown()

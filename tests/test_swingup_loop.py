@@ -148,3 +148,49 @@ def test_a_max_defaults_from_what_the_swing_voltage_gives_the_resting_cart() -> 
     at_rest = (p.limits.swing_voltage * d.force_per_volt - cp.breakaway) / (cp.M + d.reflected_mass + cp.m)
     assert params_mod.swing_a_max(p) == pytest.approx(p.swingup.a_margin * at_rest)
     assert params_mod.swing_a_max(params_mod.override(p, ["swingup.a_max=2.5"])) == 2.5
+
+
+@pytest.mark.realtime
+def test_hil_run_swing_up_stopped_mid_swing_leaves_0_v_and_disable_on_the_bus() -> None:
+    """``hil run --swing-up`` against the hanging rig in a thread on a virtual bus; the stop request
+    (what SIGINT sets) comes 1.5 s in, mid-swing."""
+    import threading
+    import time
+    import uuid
+
+    from firmware_sim.rig import Rig, run_realtime
+    from hil.app.run import run_controller
+    from hil.cli.main import build_parser
+    from hil.cli.run import run_options_from_args
+    from hil.timing import RealClock
+    from hil.transport import BusOptions, FrameIO, open_bus
+
+    p = params_mod.preset("default")
+    ch = f"swing-{uuid.uuid4().hex}"
+    stop = threading.Event()
+    clock = RealClock()
+    io = FrameIO(open_bus(BusOptions.virtual(ch)), time_source=clock.now)
+    rig = Rig(p, io, theta0=HANGING, t0=clock.now())
+    th = threading.Thread(target=run_realtime, args=(rig, clock), kwargs={"should_stop": stop.is_set}, daemon=True)
+    th.start()
+    args = build_parser().parse_args(["run", "-i", "virtual", "-c", ch, "--ignore-config", "--duration", "10",
+                                      "--rate", "200", "--no-tuning", "--swing-up"])
+    design = make_design(p, kind="voltage", rate=200.0)
+    asked: list[float] = []
+
+    def stop_after_one_and_a_half_seconds() -> bool:
+        asked.append(time.monotonic())
+        return asked[-1] - asked[0] > 1.5
+
+    try:
+        summary, node = run_controller(p, design, run_options_from_args(args),
+                                       should_stop=stop_after_one_and_a_half_seconds)
+        time.sleep(0.1)  # the rig takes the last frames
+    finally:
+        stop.set()
+        th.join(2)
+        io.shutdown()
+    tel = node.telemetry.array()
+    assert np.any(tel["mode"] == int(Mode.SWING_UP)) and np.any(np.abs(tel["voltage"]) > 1.0)
+    assert node.ctl.mode == Mode.STOPPED and summary["final_mode"] == "stopped"
+    assert rig.driver.output() == 0.0 and not rig.driver.enabled  # the last word on the bus was 0 V / disable

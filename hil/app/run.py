@@ -12,6 +12,7 @@ import can
 from hil.app.outcome import INTERRUPTED_ENDS, controller_outcome, is_balanced
 from hil.control.controller import Controller, Mode, Supervision
 from hil.control.design import Design
+from hil.control.swingup import SwingUp
 from hil.node.control_node import ControlNode
 from hil.node.rig_io import RigInterface
 from hil.node.telemetry import percentiles_us
@@ -31,6 +32,7 @@ class RunOptions:
     duration: float | None = None
     trace: str | None = None
     recover: bool = False
+    swing_up: bool = False  # swing up from hanging (docs/swing-up.md)
     tuning: Tuning = field(default_factory=Tuning)
     lead: float | None = 100e-6
 
@@ -70,7 +72,8 @@ def run_controller(p: RigParams, design: Design, opts: RunOptions, *,
     clock = opts.tuning.clock()
     logger = can.Logger(opts.trace) if opts.trace else None
     io = open_frame_io(opts.bus, clock.now, accept=controller_ids(codec), backend_stamps=True, listener=logger)
-    ctl = Controller(design, Supervision.from_params(p), recover=opts.recover)
+    ctl = Controller(design, Supervision.from_params(p), recover=opts.recover,
+                     swing=SwingUp.from_params(p) if opts.swing_up else None)
     node = ControlNode(RigInterface(io, codec, p.encoders), ctl)
     period = design.dt
     wall0 = time.perf_counter()

@@ -38,6 +38,8 @@ def register(sub: Any) -> argparse.ArgumentParser:
                    help="after stale encoder data or a limit, safe-stop and wait: catch again when fresh data "
                         "and an upright pendulum come back (driver faults, bus errors and foreign senders stay "
                         "latched)")
+    r.add_argument("--swing-up", action="store_true",
+                   help="swing the pendulum up from hanging and catch it, within limits.swing_* (docs/swing-up.md)")
     r.set_defaults(func=cmd_run)
     return r
 
@@ -48,7 +50,7 @@ def run_options_from_args(args: argparse.Namespace) -> Any:
 
     lead = None if args.lead_us is None or args.lead_us < 0 else args.lead_us * 1e-6
     return RunOptions(bus=bus_options_from_args(args), duration=args.duration, trace=args.trace,
-                      recover=args.recover, tuning=tuning_from_args(args), lead=lead)
+                      recover=args.recover, tuning=tuning_from_args(args), lead=lead, swing_up=args.swing_up)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
