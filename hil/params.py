@@ -203,7 +203,8 @@ class SwingUpTuning:
     a_max [m/s^2]: the largest cart acceleration asked for (0: from the drive, :func:`swing_a_max`);
     k [-]: energy gain on (E - E0) / (2 m g l); k_x [1/s^2], k_v [1/s]: cart centring; e0_margin [-]: the
     target energy above upright as a fraction of 2 m g l; attempts: catches tried before a safe stop;
-    catch_rate [rad/s]: the rate bound of the hand-over when the design has no catch region;
+    catch_rate [rad/s]: the rate bound of the hand-over when the design has no catch region; catch_x_share
+    [-]: the catch's cart excursion, as the closed loop predicts it, must stay inside this share of limits.x_max;
     a_margin [-]: the share of the resting cart's acceleration at limits.swing_voltage a_max defaults to.
     """
 
@@ -211,10 +212,11 @@ class SwingUpTuning:
     k: float = 20.0
     k_x: float = 6.0
     k_v: float = 3.0
-    e0_margin: float = 0.08
+    e0_margin: float = 0.05
     attempts: int = 3
     catch_rate: float = 3.0
     a_margin: float = 0.5
+    catch_x_share: float = 0.9
 
 
 @dataclass(frozen=True)
@@ -291,7 +293,8 @@ def _quanser_ip02() -> RigParams:
     cp = CartPole(M=0.57, m=0.23, l=0.3302, J=7.88e-3, b=4.3, g=9.81, coulomb=IP02_COULOMB_N,
                   stiction=IP02_STICTION_N, pivot_damping=0.0024)
     return RigParams(name="quanser-ip02", cartpole=cp, driver=Driver(v_limit=10.0, current_limit=4.0),
-                     limits=Limits(theta_max=math.radians(20.0), x_max=0.30, catch_angle=0.3))
+                     limits=Limits(theta_max=math.radians(20.0), x_max=0.30, catch_angle=0.3),
+                     swingup=SwingUpTuning(e0_margin=0.08))  # its dry friction and pivot damping: docs/swing-up.md
 
 
 PRESETS = {"default": _default, "seed-001": _seed_001, "seed-000": _seed_000, "quanser-ip02": _quanser_ip02}
@@ -407,7 +410,7 @@ def _validate_swing(p: RigParams) -> None:
         if not value > 0:
             raise ParamsError(f"{key} must be > 0, got {value!r}")
     for key, value in (("swingup.a_max", su.a_max), ("swingup.k_x", su.k_x), ("swingup.k_v", su.k_v),
-                       ("swingup.e0_margin", su.e0_margin)):
+                       ("swingup.e0_margin", su.e0_margin), ("swingup.catch_x_share", su.catch_x_share)):
         if value < 0:
             raise ParamsError(f"{key} must be >= 0, got {value!r}")
     if su.attempts < 1:

@@ -96,6 +96,18 @@ class Supervision:
                    frictionless=cp.breakaway == 0 and cp.pivot_coulomb == 0)
 
 
+def catch_excursion_rows(design: Design, horizon: float = 2.0, every: float = 0.01) -> np.ndarray:
+    """Rows r_j with r_j . s the cart position [m] ``j * every`` seconds after the LQR takes over at state s
+    (theta, theta_dot, x, x_dot), for ``horizon`` seconds: the closed loop Ad - Bd K, linear, unclamped."""
+    a_cl = np.asarray(design.Ad) - np.asarray(design.Bd).reshape(4, -1) @ np.asarray(design.K_d).reshape(-1, 4)
+    step = np.linalg.matrix_power(a_cl, max(1, round(every / design.dt)))
+    rows, m = [], np.eye(4)
+    for _ in range(max(1, round(horizon / every))):
+        m = step @ m
+        rows.append(m[2].copy())
+    return np.array(rows)
+
+
 class Controller:
     """LQR on a Kalman estimate, with the supervision state machine."""
 
@@ -150,6 +162,7 @@ class Controller:
         self.attempts: list[list] = []  # each catch: [time [s], outcome: "balancing" | "fell" | "lost"]
         self.swing_peak_x = 0.0  # the largest |x| [m] while swinging
         self._obs_time: float | None = None  # the observer's last sample time [s]
+        self._catch_rows = catch_excursion_rows(design) if swing is not None else np.zeros((0, 4))
 
     # -- transitions -----------------------------------------------------------------------------
     def arm(self) -> None:
@@ -284,14 +297,19 @@ class Controller:
         self.balance_start = None
         self._start_swing(t)
 
-    def _in_catch(self, theta: float, theta_dot: float, x: float) -> bool:
+    def _in_catch(self, theta: float, theta_dot: float, x: float, x_dot: float) -> bool:
         """(theta from upright, rate) inside the design's catch region, or |theta| < the catch angle and
-        |rate| < the swing's catch_rate; and the cart inside the swing's travel."""
+        |rate| < the swing's catch_rate; the cart inside the swing's travel; and the catch's cart
+        excursion as the closed loop's linear model predicts it (:func:`catch_excursion_rows`) within
+        ``catch_x_share`` of limits.x_max."""
         assert self.swing is not None
         region = self.design.catch
         inside = region.inside(theta, theta_dot) if region is not None else \
             abs(theta) < self.catch_angle and abs(theta_dot) < self.swing.catch_rate
-        return inside and abs(theta) < self.catch_angle and abs(x) < self.swing.x_max
+        if not (inside and abs(theta) < self.catch_angle and abs(x) < self.swing.x_max):
+            return False
+        peak = float(np.max(np.abs(self._catch_rows @ np.array([theta, theta_dot, x, x_dot]))))
+        return peak < self.swing.catch_x_share * self.sup.x_max
 
     def _supervise_swing(self, t: float, r: Reading) -> bool:
         """ARMED -> SWING_UP when outside the catch region; SWING_UP's limits and hand-over to BALANCING.
@@ -302,7 +320,7 @@ class Controller:
             return True
         th, th_dot = obs.theta_upright, obs.theta_dot
         if self.mode == Mode.ARMED:
-            if not self._in_catch(th, th_dot, obs.x):
+            if not self._in_catch(th, th_dot, obs.x, obs.x_dot):
                 if self.sample_ok:
                     self._start_swing(t)
                 return True
@@ -320,15 +338,15 @@ class Controller:
             self._fault(t, f"swing-up travel limit: |x| = {abs(obs.x):.3f} m > {sw.x_max:g} m")
         elif e > sw.energy:
             self._fault(t, f"swing-up energy limit: E = {e:.2f} x 2mgl above upright > {sw.energy:g}")
-        elif not self._in_catch(th, th_dot, obs.x):
+        elif not self._in_catch(th, th_dot, obs.x, obs.x_dot):
             self.in_catch_since = None
         elif self.in_catch_since is None:
             # inside: seed the Kalman filter from the observer; it runs from here on every sample
             self.in_catch_since = t
             self._seed_estimator(th, th_dot, obs.x, obs.x_dot)
         elif t - self.in_catch_since >= self.sup.catch_dwell - 1e-9:
-            theta, theta_dot, x, _ = self.estimator.state
-            if self._in_catch(theta, theta_dot, x):
+            theta, theta_dot, x, x_dot = self.estimator.state
+            if self._in_catch(theta, theta_dot, x, x_dot):
                 self.mode = Mode.BALANCING
                 self.balance_start = t
                 self.attempts.append([t, "balancing"])

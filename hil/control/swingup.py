@@ -169,7 +169,8 @@ class SwingUp:
     swing-up start); x_max [m]: the cart's travel while swinging (a breach is a fault; the guard keeps
     inside GUARD_SHARE of it); energy [-]: the largest E above upright as a fraction of 2 m g l;
     attempts: catches tried before a safe stop; catch_rate [rad/s]: the hand-over's rate bound when the
-    design has no catch region; bandwidth [rad/s]: the observer's.
+    design has no catch region; catch_x_share [-]: the share of limits.x_max the catch's predicted cart
+    excursion must stay inside; bandwidth [rad/s]: the observer's.
     """
 
     cartpole: CartPole
@@ -181,6 +182,7 @@ class SwingUp:
     energy: float
     attempts: int = 3
     catch_rate: float = 3.0
+    catch_x_share: float = 0.9
     bandwidth: float = 60.0
 
     @classmethod
@@ -191,7 +193,7 @@ class SwingUp:
                            x_guard=GUARD_SHARE * lim.swing_x_max, e0_margin=su.e0_margin)
         return cls(cartpole=p.cartpole, drive=p.drive, tuning=tune, voltage=min(lim.swing_voltage, p.driver.v_limit),
                    time=lim.swing_time, x_max=lim.swing_x_max, energy=lim.swing_energy, attempts=su.attempts,
-                   catch_rate=su.catch_rate)
+                   catch_rate=su.catch_rate, catch_x_share=su.catch_x_share)
 
     def command(self, theta: float, theta_dot: float, x: float, x_dot: float) -> float:
         """The voltage [V] of the energy law in the state (theta absolute [rad], rates), clamped to ``voltage``."""
