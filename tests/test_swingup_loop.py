@@ -95,8 +95,8 @@ def test_the_swing_energy_limit_stops_the_motor() -> None:
 
 
 def test_a_failed_catch_goes_back_to_swing_up_and_the_last_attempt_ends_in_a_safe_stop() -> None:
-    # a 0.05 rad angle limit: every catch falls out of it at once
-    r = swing(sets=("limits.theta_max=0.05", "limits.catch_angle=0.05", "swingup.attempts=2",
+    # a 0.02 rad angle limit: every catch falls out of it at once
+    r = swing(sets=("limits.theta_max=0.02", "limits.catch_angle=0.02", "swingup.attempts=2",
                     "limits.swing_energy=0.95"), duration=15.0)
     su = r.summary["swing_up"]
     assert [a["outcome"] for a in su["attempts"]] == ["fell", "fell"]
