@@ -146,8 +146,8 @@ class Limits:
     catch_angle: float = 0.3
     stale_time: float = 0.02
     hold_force: float = 1.0  # [N] the most a resting cart's dry friction is trusted to hold (stuck-encoder watch)
-    # swing-up (docs/swing-up.md): the largest command [V], the longest swing [s], the cart's travel [m],
-    # the energy overshoot [fraction of 2 m g l above upright]; each breach is a fault
+    # swing-up (docs/swing-up.md): the largest command [V] (at most driver.v_limit), the longest swing [s],
+    # the cart's travel [m] (at most x_max), the energy overshoot [fraction of 2 m g l above upright]
     swing_voltage: float = 6.0
     swing_time: float = 15.0
     swing_x_max: float = 0.25
@@ -212,7 +212,7 @@ class SwingUpTuning:
     k: float = 20.0
     k_x: float = 6.0
     k_v: float = 3.0
-    e0_margin: float = 0.05
+    e0_margin: float = 0.065
     attempts: int = 3
     catch_rate: float = 3.0
     a_margin: float = 0.5
@@ -417,11 +417,6 @@ def _validate_swing(p: RigParams) -> None:
         raise ParamsError(f"swingup.attempts must be >= 1, got {su.attempts!r}")
     if su.a_margin > 1:
         raise ParamsError(f"swingup.a_margin must be in (0, 1], got {su.a_margin!r}")
-    if lim.swing_voltage > p.driver.v_limit:
-        raise ParamsError(f"limits.swing_voltage ({lim.swing_voltage} V) must not exceed driver.v_limit "
-                          f"({p.driver.v_limit} V)")
-    if lim.swing_x_max > lim.x_max:
-        raise ParamsError(f"limits.swing_x_max ({lim.swing_x_max} m) must not exceed limits.x_max ({lim.x_max} m)")
     if su.e0_margin >= lim.swing_energy:
         raise ParamsError(f"swingup.e0_margin ({su.e0_margin}) must be below limits.swing_energy "
                           f"({lim.swing_energy}): the target would be a fault")
@@ -433,7 +428,7 @@ def swing_a_max(p: RigParams) -> float:
     if p.swingup.a_max > 0:
         return p.swingup.a_max
     cp, d = p.cartpole, p.drive
-    force = p.limits.swing_voltage * d.force_per_volt - cp.breakaway
+    force = min(p.limits.swing_voltage, p.driver.v_limit) * d.force_per_volt - cp.breakaway
     return max(0.0, p.swingup.a_margin * force / (cp.M + d.reflected_mass + cp.m))
 
 

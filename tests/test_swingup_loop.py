@@ -134,7 +134,7 @@ def test_swinging_up_is_active_on_the_heartbeat() -> None:
     assert _NODE_STATE[Mode.SWING_UP] == NodeState.ACTIVE
 
 
-@pytest.mark.parametrize(("key", "value"), [("limits.swing_voltage", "11.0"), ("limits.swing_x_max", "0.31"),
+@pytest.mark.parametrize(("key", "value"), [("limits.swing_voltage", "0"), ("limits.swing_x_max", "-0.1"),
                                             ("swingup.attempts", "0"), ("swingup.e0_margin", "0.6"),
                                             ("limits.swing_time", "0")])
 def test_swing_up_parameters_outside_their_sense_are_refused_naming_the_key(key: str, value: str) -> None:

@@ -189,10 +189,11 @@ class SwingUp:
     def from_params(cls, p: RigParams) -> SwingUp:
         """The swing-up of the design's parameters: ``limits.swing_*`` and the ``swingup`` section."""
         su, lim = p.swingup, p.limits
+        x_max = min(lim.swing_x_max, lim.x_max)
         tune = SwingTuning(a_max=swing_a_max(p), k=su.k, k_x=su.k_x, k_v=su.k_v,
-                           x_guard=GUARD_SHARE * lim.swing_x_max, e0_margin=su.e0_margin)
+                           x_guard=GUARD_SHARE * x_max, e0_margin=su.e0_margin)
         return cls(cartpole=p.cartpole, drive=p.drive, tuning=tune, voltage=min(lim.swing_voltage, p.driver.v_limit),
-                   time=lim.swing_time, x_max=lim.swing_x_max, energy=lim.swing_energy, attempts=su.attempts,
+                   time=lim.swing_time, x_max=x_max, energy=lim.swing_energy, attempts=su.attempts,
                    catch_rate=su.catch_rate, catch_x_share=su.catch_x_share)
 
     def command(self, theta: float, theta_dot: float, x: float, x_dot: float) -> float:
