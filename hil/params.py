@@ -146,6 +146,12 @@ class Limits:
     catch_angle: float = 0.3
     stale_time: float = 0.02
     hold_force: float = 1.0  # [N] the most a resting cart's dry friction is trusted to hold (stuck-encoder watch)
+    # swing-up (docs/swing-up.md): the largest command [V] (at most driver.v_limit), the longest swing [s],
+    # the cart's travel [m] (at most x_max), the energy overshoot [fraction of 2 m g l above upright]
+    swing_voltage: float = 6.0
+    swing_time: float = 15.0
+    swing_x_max: float = 0.25
+    swing_energy: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -191,6 +197,29 @@ class Estimator:
 
 
 @dataclass(frozen=True)
+class SwingUpTuning:
+    """The swing-up law's tuning (docs/swing-up.md; used only with ``--swing-up``).
+
+    a_max [m/s^2]: the largest cart acceleration asked for (0: from the drive, :func:`swing_a_max`);
+    k [-]: energy gain on (E - E0) / (2 m g l); k_x [1/s^2], k_v [1/s]: cart centring; e0_margin [-]: the
+    target energy above upright as a fraction of 2 m g l; attempts: catches tried before a safe stop;
+    catch_rate [rad/s]: the rate bound of the hand-over when the design has no catch region; catch_x_share
+    [-]: the catch's cart excursion, as the closed loop predicts it, must stay inside this share of limits.x_max;
+    a_margin [-]: the share of the resting cart's acceleration at limits.swing_voltage a_max defaults to.
+    """
+
+    a_max: float = 0.0
+    k: float = 20.0
+    k_x: float = 6.0
+    k_v: float = 3.0
+    e0_margin: float = 0.065
+    attempts: int = 3
+    catch_rate: float = 3.0
+    a_margin: float = 0.5
+    catch_x_share: float = 0.9
+
+
+@dataclass(frozen=True)
 class RigParams:
     """The whole parameter set of one rig."""
 
@@ -204,6 +233,7 @@ class RigParams:
     control: Control = field(default_factory=Control)
     estimator: Estimator = field(default_factory=Estimator)
     bus: Bus = field(default_factory=Bus)
+    swingup: SwingUpTuning = field(default_factory=SwingUpTuning)
 
 
 SECTIONS: dict[str, type] = {
@@ -216,6 +246,7 @@ SECTIONS: dict[str, type] = {
     "control": Control,
     "estimator": Estimator,
     "bus": Bus,
+    "swingup": SwingUpTuning,
 }
 INPUT_KINDS = ("force", "acceleration", "voltage")
 FRICTION_MODES = ("observer", "feedforward", "none")
@@ -262,7 +293,8 @@ def _quanser_ip02() -> RigParams:
     cp = CartPole(M=0.57, m=0.23, l=0.3302, J=7.88e-3, b=4.3, g=9.81, coulomb=IP02_COULOMB_N,
                   stiction=IP02_STICTION_N, pivot_damping=0.0024)
     return RigParams(name="quanser-ip02", cartpole=cp, driver=Driver(v_limit=10.0, current_limit=4.0),
-                     limits=Limits(theta_max=math.radians(20.0), x_max=0.30, catch_angle=0.3))
+                     limits=Limits(theta_max=math.radians(20.0), x_max=0.30, catch_angle=0.3),
+                     swingup=SwingUpTuning(e0_margin=0.08))  # its dry friction and pivot damping: docs/swing-up.md
 
 
 PRESETS = {"default": _default, "seed-001": _seed_001, "seed-000": _seed_000, "quanser-ip02": _quanser_ip02}
@@ -358,6 +390,7 @@ def validate(p: RigParams) -> RigParams:
         raise ParamsError(f"limits.x_max ({p.limits.x_max} m) must be inside the end stops (+-{p.track.length / 2} m)")
     if p.limits.catch_angle > p.limits.theta_max:
         raise ParamsError("limits.catch_angle must not exceed limits.theta_max")
+    _validate_swing(p)
     if not 0.0 <= p.bus.load < 1.0:
         raise ParamsError(f"bus.load must be in [0, 1) (a share of the bus time), got {p.bus.load!r}")
     if not 0 <= p.bus.load_id <= 0x7FF:
@@ -365,6 +398,38 @@ def validate(p: RigParams) -> RigParams:
     if p.driver.counter_max_gap < 1 or p.driver.counter_max_gap > 14:
         raise ParamsError("driver.counter_max_gap must be in 1..14 (4-bit rolling counter)")
     return p
+
+
+def _validate_swing(p: RigParams) -> None:
+    """The swing-up's limits and tuning (docs/swing-up.md)."""
+    lim, su = p.limits, p.swingup
+    positive = {"limits.swing_voltage": lim.swing_voltage, "limits.swing_time": lim.swing_time,
+                "limits.swing_x_max": lim.swing_x_max, "limits.swing_energy": lim.swing_energy,
+                "swingup.k": su.k, "swingup.catch_rate": su.catch_rate, "swingup.a_margin": su.a_margin}
+    for key, value in positive.items():
+        if not value > 0:
+            raise ParamsError(f"{key} must be > 0, got {value!r}")
+    for key, value in (("swingup.a_max", su.a_max), ("swingup.k_x", su.k_x), ("swingup.k_v", su.k_v),
+                       ("swingup.e0_margin", su.e0_margin), ("swingup.catch_x_share", su.catch_x_share)):
+        if value < 0:
+            raise ParamsError(f"{key} must be >= 0, got {value!r}")
+    if su.attempts < 1:
+        raise ParamsError(f"swingup.attempts must be >= 1, got {su.attempts!r}")
+    if su.a_margin > 1:
+        raise ParamsError(f"swingup.a_margin must be in (0, 1], got {su.a_margin!r}")
+    if su.e0_margin >= lim.swing_energy:
+        raise ParamsError(f"swingup.e0_margin ({su.e0_margin}) must be below limits.swing_energy "
+                          f"({lim.swing_energy}): the target would be a fault")
+
+
+def swing_a_max(p: RigParams) -> float:
+    """The swing-up's a_max [m/s^2]: ``swingup.a_max``, or when 0 the acceleration limits.swing_voltage gives
+    the cart at rest (drive force less the breakaway, over cart, rotor and pendulum mass) times a_margin."""
+    if p.swingup.a_max > 0:
+        return p.swingup.a_max
+    cp, d = p.cartpole, p.drive
+    force = min(p.limits.swing_voltage, p.driver.v_limit) * d.force_per_volt - cp.breakaway
+    return max(0.0, p.swingup.a_margin * force / (cp.M + d.reflected_mass + cp.m))
 
 
 def from_mapping(data: Mapping[str, Any], *, source: str = "<mapping>") -> RigParams:

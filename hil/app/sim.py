@@ -36,6 +36,7 @@ from hil.app.outcome import INTERRUPTED_ENDS, controller_outcome, describe_end, 
 from hil.control.angles import wrap_angle
 from hil.control.controller import Controller, Supervision
 from hil.control.design import Design
+from hil.control.swingup import SwingUp
 from hil.node.control_node import ControlNode
 from hil.node.rig_io import DROPPED, RigInterface
 from hil.node.telemetry import DEFAULT_WINDOW_S, Telemetry
@@ -70,6 +71,7 @@ class SimConfig:
     telemetry: str | None = None  # the telemetry file, streamed as the run goes (None: only the window)
     window_s: float = DEFAULT_WINDOW_S  # run time kept in memory for the plot [s]
     status: bool = False  # a progress line on stderr every PROGRESS_PERIOD_S of wall time
+    swing_up: bool = False  # the controller swings the pendulum up from hanging (docs/swing-up.md)
 
 
 @dataclass
@@ -196,7 +198,8 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     period = 1.0 / cfg.rate
     telemetry = Telemetry.open(cfg.telemetry, period=period, window_s=cfg.window_s, truth=True)
     node = ControlNode(RigInterface(ctl_side, codec, p.encoders),
-                       Controller(design, Supervision.from_params(p), recover=cfg.recover),
+                       Controller(design, Supervision.from_params(p), recover=cfg.recover,
+                                  swing=SwingUp.from_params(p) if cfg.swing_up else None),
                        simulated_time=cfg.lockstep, telemetry=telemetry)
     add_truth = telemetry.add_truth
     stop_requested = should_stop or (lambda: False)
@@ -308,6 +311,8 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     summary["timing_model"] = timing_model(rp, cfg, timed)
     summary["sensor_to_actuator_delay_us"] = delay_summary(rig.command_delays)
     summary["rig_differences"] = params_mod.differences(p, rp)
+    if cfg.swing_up:
+        summary["swing_up"] = swing_summary(node, t0)
     return SimResult(node=node, rig=rig, timing=timing, summary=summary)
 
 
@@ -373,6 +378,21 @@ def timing_model(rp: RigParams, cfg: SimConfig, timed: _LockstepBus | None) -> d
             "pwm_update_period_s": rp.driver.update_period, "sample_lead_s": timed.lead,
             "frames_on_wire": sched.sent, "foreign_frames_on_wire": sched.foreign_sent,
             "bus_busy_fraction": sched.busy_time / span if span > 0 else 0.0}
+
+
+def swing_summary(node: ControlNode, t0: float) -> dict[str, Any]:
+    """The swing-up's phases, times from ``t0`` [s]: every swing-up start, each catch attempt (time and
+    outcome: balancing, fell), the balance start, the swing-up time (first start to the last balance start)
+    and the peak |x| [m] while swinging."""
+    ctl = node.ctl
+    start = ctl.swing_start
+    bal = ctl.balance_start if ctl.balance_start is not None and ctl.attempts else None
+    return {"start_s": start - t0 if start is not None else None,
+            "starts_s": [s - t0 for s in ctl.swing_starts],
+            "attempts": [{"t_s": a[0] - t0, "outcome": a[1]} for a in ctl.attempts],
+            "balance_start_s": bal - t0 if bal is not None else None,
+            "swing_up_time_s": bal - start if bal is not None and start is not None else None,
+            "peak_abs_x_m": ctl.swing_peak_x}
 
 
 def delay_summary(delays: list[float]) -> dict[str, float | int]:

@@ -59,6 +59,10 @@ UNITS: dict[str, dict[str, str]] = {
         "catch_angle": "rad, balancing starts within",
         "stale_time": "s, older encoder data is a fault",
         "hold_force": "N, the most a resting cart's dry friction is trusted to hold (stuck-encoder watch)",
+        "swing_voltage": "V, the most the swing-up drives the motor with",
+        "swing_time": "s, swing-up time limit (then a safe stop)",
+        "swing_x_max": "m, cart travel limit while swinging (a breach is a safe stop)",
+        "swing_energy": "-, energy overshoot above upright, as a share of 2 m g l, that stops the swing-up",
     },
     "control": {
         "q": "-, LQR Q diagonal on [theta, theta_dot, x, x_dot]",
@@ -72,6 +76,17 @@ UNITS: dict[str, dict[str, str]] = {
         "force_noise": "N, process noise std per sample",
         "meas_noise_scale": "-, measurement noise in multiples of the quantisation noise",
         "disturbance_drift": "N/sqrt(s), how fast the observer's force on the cart may wander",
+    },
+    "swingup": {
+        "a_max": "m/s^2, the largest cart acceleration asked for (0 = from the drive and a_margin)",
+        "k": "-, energy gain on (E - E0) / (2 m g l)",
+        "k_x": "1/s^2, cart centring on position",
+        "k_v": "1/s, cart centring on velocity",
+        "e0_margin": "-, target energy above upright, as a share of 2 m g l",
+        "attempts": "-, catches tried before a safe stop",
+        "catch_rate": "rad/s, the hand-over's rate bound when the design has no catch region",
+        "a_margin": "-, share of the resting cart's acceleration at limits.swing_voltage that a_max defaults to",
+        "catch_x_share": "-, the catch's predicted cart excursion must stay inside this share of limits.x_max",
     },
     "bus": {
         "bitrate": "bit/s, lock-step frame timing",

@@ -143,6 +143,8 @@ class RunStats:
             e = self._err_sq
             for i in range(4):
                 d = row[4 + i] - row[16 + i]
+                if i == 0:  # the truth counts whole turns (a swing-up may come up on the far side)
+                    d = math.remainder(d, 2.0 * math.pi)
                 e[i] += d * d
 
     def settle_time(self) -> float | None:
