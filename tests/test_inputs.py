@@ -71,7 +71,7 @@ BAD_INPUTS = [
     ((*HIL, "run", *BUS, "--design", "{design}", "--r", "0.2"), "--r would be ignored"),
     ((*HIL, "run", *BUS, "--design", "{design}", "--q", "1,0,1,0", "--r", "1"), "--q, --r would be ignored"),
     ((*HIL, "run", *BUS, "--design", "{design}", "--set", "control.rate=500"),
-     "--set control.rate=500 would be ignored"),
+     "was made for other parameters than --params default: control.rate = 1000.0 there, 500.0 here"),
     ((*HIL, "run", *BUS, "--design", "{design}", "--set", "cartpole.m=0.2"),
      "was made for other parameters than --params default: cartpole.m = 0.109 there, 0.2 here"),
     ((*HIL, "run", *BUS, "--design", "{design}", "--params", "seed-001"),

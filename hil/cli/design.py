@@ -22,10 +22,10 @@ def design_params(p: RigParams) -> dict[str, dict[str, Any]]:
 
 
 def check_frozen_design(args: argparse.Namespace, rep: dict[str, Any], p: RigParams) -> None:
-    """:class:`HilError` when ``--design`` meets options it would ignore (``--q``, ``--r``, ``--set control.*``)
-    or was made for other parameters than ``--params``/``--set`` give."""
+    """:class:`HilError` when ``--design`` meets options it would ignore (``--q``, ``--r``) or was made for other
+    parameters than ``--params``/``--set`` give (a ``--set control.*`` the design does not have is one)."""
+    # a --set control.* that agrees with the design is harmless; one that differs is named by the check below
     ignored = [o for o, v in (("--q", args.q), ("--r", args.r)) if v is not None]
-    ignored += [f"--set {o}" for o in getattr(args, "overrides", ()) if o.strip().startswith("control.")]
     if ignored:
         raise HilError(f"{', '.join(ignored)} would be ignored: --design {args.design} has its own gains; drop "
                        "the option, or make a new design with it (hil design ... --json > FILE.json)")
