@@ -64,19 +64,21 @@ def _stuff_bit(state: int, bit: int) -> tuple[int, int]:
     return bit * 5 + run, 0
 
 
-def _stuff_table() -> tuple[int, ...]:
+def _stuff_table(width: int) -> tuple[int, ...]:
+    """For every stuffing state and every ``width``-bit value (most significant first): the stuff bits it
+    needs times 16 plus the state after it."""
     table = []
     for state in range(10):
-        for byte in range(256):
+        for bits in range(1 << width):
             s, n = state, 0
-            for i in range(7, -1, -1):
-                s, k = _stuff_bit(s, (byte >> i) & 1)
+            for i in range(width - 1, -1, -1):
+                s, k = _stuff_bit(s, (bits >> i) & 1)
                 n += k
             table.append(n * 16 + s)
     return tuple(table)
 
 
-_STUFF = _stuff_table()
+_STUFF = _stuff_table(8)
 
 
 def stuff_bits(value: int, nbits: int) -> int:
@@ -99,19 +101,7 @@ def worst_stuff_bits(nbits: int) -> int:
     return (nbits - 1) // 4
 
 
-def _stuff7_table() -> tuple[int, ...]:
-    table = []
-    for state in range(10):
-        for bits in range(128):
-            s, n = state, 0
-            for i in range(6, -1, -1):
-                s, k = _stuff_bit(s, (bits >> i) & 1)
-                n += k
-            table.append(n * 16 + s)
-    return tuple(table)
-
-
-_STUFF7 = _stuff7_table()
+_STUFF7 = _stuff_table(7)
 # (ID, DLC, extended, remote) -> (header bits, CRC register, stuffing state, stuff bits) after the header
 _HEADERS: dict[tuple[int, int, bool, bool], tuple[int, int, int, int]] = {}
 _HEADERS_MAX = 4096

@@ -15,11 +15,11 @@ from hil.cli.args import (
     EXIT_OK,
     add_params_arguments,
     dumps_json,
-    int_in,
     params_from_args,
 )
-from hil.cli.progress import Progress, add_progress_arguments, progress_wanted
-from hil.cli.signals import Interrupted, stop_signals
+from hil.cli.batch import add_backend_arguments, run_batch
+from hil.cli.progress import add_progress_arguments
+from hil.cli.signals import stop_signals
 
 
 def register(sub: Any) -> argparse.ArgumentParser:
@@ -31,10 +31,7 @@ def register(sub: Any) -> argparse.ArgumentParser:
     fa.add_argument("--ideal-timing", action="store_true", help="no bus timing: frames and commands act at once")
     fa.add_argument("--seed", type=int, default=1, help="random seed of the faults")
     fa.add_argument("--json", action="store_true", help="machine-readable rows")
-    where = fa.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int_in(1, 1024), default=1,
-                       help="local worker processes (default 1: in this process; the rows are the same)")
-    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask distributed scheduler")
+    add_backend_arguments(fa)
     add_progress_arguments(fa)
     fa.set_defaults(func=cmd_faults)
     return fa
@@ -43,31 +40,15 @@ def register(sub: Any) -> argparse.ArgumentParser:
 def cmd_faults(args: argparse.Namespace) -> int:
     """``hil faults``: exit 0 when every scenario ended as a safe rig must (or a signal stopped it), 1 otherwise."""
     from hil.suites.faults import SCENARIOS, markdown, scenario_specs, table_row
-    from hil.sweep.backends import make_backend
-    from hil.sweep.execute import check_runs, run_one
+    from hil.sweep.execute import check_runs
 
     params_from_args(args)
     specs = scenario_specs(args.params, tuple(args.overrides), tuple(args.rig_overrides), seed=args.seed,
                            ideal_timing=args.ideal_timing)
     check_runs(specs)
-    done: dict[str, dict[str, Any]] = {}
-    stopped_by = None
-    backend = None
     with stop_signals() as flag:
-        try:
-            with flag.held():  # the pool's PIDs are known before a signal can end the command
-                backend = make_backend(args.workers, args.scheduler)
-            with Progress("hil faults", len(SCENARIOS), enabled=progress_wanted(args)) as progress:
-                progress.update(0, SCENARIOS[0].label)
-                for row in backend.rows(run_one, specs):
-                    done[row["run"]] = row
-                    running = next((sc.label for s, sc in zip(specs, SCENARIOS) if s.run_id not in done), "")
-                    progress.update(len(done), running)
-        except Interrupted:
-            stopped_by = flag.name
-        finally:
-            if backend is not None:
-                backend.close()
+        batch = run_batch(flag, args, "hil faults", specs, [sc.label for sc in SCENARIOS])
+        done, stopped_by = batch.rows, batch.stopped_by
         flag.finish()  # from here on a signal only lets the output complete
         rows = [table_row({"fault": sc.label, **done[s.run_id]}) for s, sc in zip(specs, SCENARIOS)
                 if s.run_id in done]

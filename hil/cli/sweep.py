@@ -6,6 +6,7 @@ import argparse
 from typing import Any
 
 from hil.cli.args import EXIT_NOT_BALANCED, EXIT_OK, check_output_path, dumps_json, int_in, plot_suffixes
+from hil.cli.batch import add_backend_arguments
 from hil.cli.progress import add_progress_arguments, progress_wanted
 from hil.cli.signals import stop_signals
 
@@ -17,10 +18,7 @@ def register(sub: Any) -> argparse.ArgumentParser:
                                    "and stream one CSV row per run to -o.")
     s.add_argument("spec", metavar="SPEC.toml", help="the sweep file")
     s.add_argument("-o", "--output", metavar="ROWS.csv", required=True, help="rows, written as runs finish")
-    where = s.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int_in(1, 1024), default=None,
-                       help="local worker processes (default: the cores available; 1 runs in this process)")
-    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask distributed scheduler")
+    add_backend_arguments(s, default_workers=None)
     s.add_argument("--resume", action="store_true", help="continue the sweep in -o: run only what it lacks")
     s.add_argument("--limit", type=int_in(1, 10**7), default=None, help="run at most this many (new) runs")
     s.add_argument("--plot", metavar="FILE.png", help="success rate per swept axis, settle-time histogram")

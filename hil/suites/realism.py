@@ -224,12 +224,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     the rows so far, marked partial), 1 otherwise, 2 on a usage error."""
     import time
 
-    from hil.cli.args import EXIT_NOT_BALANCED, EXIT_OK, EXIT_USAGE, Parser, dumps_json, int_in, positive
-    from hil.cli.progress import Progress, add_progress_arguments, progress_wanted
-    from hil.cli.signals import Interrupted, stop_signals
+    from hil.cli.args import EXIT_NOT_BALANCED, EXIT_OK, EXIT_USAGE, Parser, dumps_json, positive
+    from hil.cli.batch import add_backend_arguments, run_batch
+    from hil.cli.progress import add_progress_arguments
+    from hil.cli.signals import stop_signals
     from hil.errors import HilError
-    from hil.sweep.backends import make_backend
-    from hil.sweep.execute import check_runs, run_one
+    from hil.sweep.execute import check_runs
 
     ap = Parser(prog="python3 -m hil.suites.realism",
                 description="The realism table: the balance with each of the rig's real effects (docs/rig.md).")
@@ -238,37 +238,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help=f"simulated seconds per run (default {DURATION:g}, the targets {TARGET_DURATION:g})")
     ap.add_argument("--seed", type=int, default=SEED, help="the runs' seed (default 1)")
     ap.add_argument("--no-targets", action="store_true", help="the table only, without the 60 s targets runs")
-    where = ap.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int_in(1, 1024), default=1,
-                       help="local worker processes (default 1: in this process; the rows are the same)")
-    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask distributed scheduler")
+    add_backend_arguments(ap)
     add_progress_arguments(ap)
     args = ap.parse_args(argv)
     rows_def = ROWS + (() if args.no_targets else TARGETS)
     specs = specs_of(rows_def, seed=args.seed, duration=args.duration)
-    backend = None
-    done: dict[str, dict[str, Any]] = {}
-    stopped_by = None
     wall0 = time.perf_counter()
     with stop_signals() as flag:
         try:
             check_runs(specs)
-            with flag.held():
-                backend = make_backend(args.workers, args.scheduler)
-            with Progress("realism", len(specs), enabled=progress_wanted(args)) as progress:
-                progress.update(0, rows_def[0].label)
-                for row in backend.rows(run_one, specs):
-                    done[row["run"]] = row
-                    running = next((r.label for s, r in zip(specs, rows_def) if s.run_id not in done), "")
-                    progress.update(len(done), running)
         except HilError as err:
             print(f"python3 -m hil.suites.realism: error: {err}", file=sys.stderr)
             return EXIT_USAGE
-        except Interrupted:
-            stopped_by = flag.name
-        finally:
-            if backend is not None:
-                backend.close()
+        batch = run_batch(flag, args, "realism", specs, [r.label for r in rows_def])
+        done, stopped_by = batch.rows, batch.stopped_by
         flag.finish()
         rows = [{"label": r.label, **done[s.run_id]} for s, r in zip(specs, rows_def) if s.run_id in done]
         table = [r for r, d in zip(rows, rows_def) if d.target_pp_m is None]
@@ -277,14 +260,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.json:
             print(dumps_json({"rows": table, "targets": targets, "partial": stopped_by is not None,
                               "interrupted_by": stopped_by, "wall_seconds": wall,
-                              "backend": getattr(backend, "name", None), "workers": getattr(backend, "workers", 1)}))
+                              "backend": batch.backend, "workers": batch.workers}))
         else:
             print(markdown(table))
             if targets:
                 print()
                 print(targets_markdown(targets, [d for d in rows_def if d.target_pp_m is not None]))
             print(f"\n{len(rows)} lock-step runs, catch from {THETA0:g} rad, seed {args.seed}, {wall:.0f} s on "
-                  f"{getattr(backend, 'name', '-')} ({getattr(backend, 'workers', 1)} workers)")
+                  f"{batch.backend} ({batch.workers} workers)")
             if stopped_by:
                 print(f"partial: stopped by {stopped_by} after {len(rows)} of {len(specs)} runs")
     if stopped_by:

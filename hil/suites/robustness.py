@@ -389,10 +389,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         Parser,
         add_params_arguments,
         dumps_json,
-        int_in,
         params_from_args,
         positive,
     )
+    from hil.cli.batch import add_backend_arguments
     from hil.cli.progress import Progress, add_progress_arguments, progress_wanted
     from hil.cli.signals import stop_signals
 
@@ -402,10 +402,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=SEED, help="random seed of the faults (default 1)")
     ap.add_argument("--duration", type=positive, default=DURATION, help="simulated seconds per run (default 5)")
     ap.add_argument("--json", action="store_true", help="machine-readable result")
-    where = ap.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int_in(1, 1024), default=1,
-                       help="local worker processes (default 1: in this process; the rows are the same)")
-    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask distributed scheduler")
+    add_backend_arguments(ap)
     add_progress_arguments(ap)
     args = ap.parse_args(argv)
     try:
