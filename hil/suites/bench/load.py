@@ -25,46 +25,16 @@ from typing import Any
 
 import numpy as np
 
+from firmware_sim.bus_timing import frame_bits
+
 LOAD_IDS = (0x050, 0x500)  # above (lower ID wins arbitration) and below every ID of ours
 
 
 # -- CAN frame arithmetic -----------------------------------------------------------------------------
 
-def _crc15(bits: list[int]) -> list[int]:
-    crc = 0
-    for b in bits:
-        nxt = b ^ ((crc >> 14) & 1)
-        crc = (crc << 1) & 0x7FFF
-        if nxt:
-            crc ^= 0x4599
-    return [(crc >> (14 - i)) & 1 for i in range(15)]
-
-
-def frame_bits(arbitration_id: int, data: bytes) -> int:
-    """Bits on the wire of a classic 11-bit data frame, stuff bits and the 3-bit interframe space included.
-
-    47 + 8·DLC bits unstuffed (111 for 8 bytes), up to 135 with worst-case stuffing.
-    """
-    bits = [0] + [(arbitration_id >> (10 - i)) & 1 for i in range(11)] + [0, 0, 0]
-    bits += [(len(data) >> (3 - i)) & 1 for i in range(4)]
-    for byte in data:
-        bits += [(byte >> (7 - i)) & 1 for i in range(8)]
-    bits += _crc15(bits)
-    stuffed, run, last = 0, 0, None
-    for b in bits:
-        if b == last:
-            run += 1
-        else:
-            run, last = 1, b
-        if run == 5:
-            stuffed += 1
-            last, run = 1 - b, 1  # the stuff bit starts a run of its own
-    return len(bits) + stuffed + 13  # CRC delimiter, ACK slot + delimiter, EOF 7, IFS 3
-
-
 def worst_frame_bits(dlc: int = 8) -> int:
     """Worst-case bits of a classic 11-bit frame with ``dlc`` bytes (Davis et al.): 135 for 8 bytes."""
-    return 8 * dlc + 47 + (34 + 8 * dlc - 1) // 4
+    return frame_bits(0, bytes(dlc), worst_case=True)
 
 
 def bus_load_for_rate(rate: float, *, bitrate: float = 1e6, frames_per_cycle: int = 2,
