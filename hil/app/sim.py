@@ -168,6 +168,15 @@ class _LockstepBus:
                 sched.step()
 
 
+def _log_tap(tap: FrameIO, logger: Any, t: float | None) -> None:
+    """Every frame the ``--trace`` tap holds to its logger, stamped ``t`` [s] (lock-step: the simulated
+    time of the cycle) or, with None, keeping the bus's own stamps (real time)."""
+    while (m := tap.bus.recv(0)) is not None:
+        if t is not None:
+            m.timestamp = t
+        logger.on_message_received(m)
+
+
 def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
             should_stop: Callable[[], bool | str] | None = None) -> SimResult:
     """Run rig + controller for ``cfg.duration`` seconds; returns telemetry, counters and a summary.
@@ -224,9 +233,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                 node.cycle(t, period)
                 add_truth(rig.plant.s.mech, rig.driver.output(rig.plant.s.at_stop))
                 if tap is not None:
-                    while (m := tap.bus.recv(0)) is not None:
-                        m.timestamp = t
-                        logger.on_message_received(m)
+                    _log_tap(tap, logger, t)
                 return True
 
             timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=t0, should_stop=stop_requested,
@@ -249,9 +256,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                 rig.poll(t)  # the command acts from now
                 add_truth(rig.plant.s.mech, rig.driver.output(rig.plant.s.at_stop))
                 if tap is not None:
-                    while (m := tap.bus.recv(0)) is not None:
-                        m.timestamp = t
-                        logger.on_message_received(m)
+                    _log_tap(tap, logger, t)
                 return True
 
             timing = run_fixed_rate(clock, period, cycle, duration=cfg.duration, t0=t0, should_stop=stop_requested,
@@ -298,10 +303,8 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
         if logger is not None:
             # what the tap still holds: in lock-step everything since the last cycle, in real time what
             # came after the notifier's last read (a safe-stop frame at the very end)
-            while tap is not None and (m := tap.bus.recv(0)) is not None:
-                if cfg.lockstep:
-                    m.timestamp = clock.now()
-                logger.on_message_received(m)
+            if tap is not None:
+                _log_tap(tap, logger, clock.now() if cfg.lockstep else None)
             logger.stop()
         for io in (ctl_io, rig_io, tap, foreign):
             if io is not None:
