@@ -78,7 +78,7 @@ def simulate_law(tune: SwingTuning, seconds: float, theta0: float = math.pi - 0.
 
 
 def test_the_law_pumps_the_pendulum_to_the_upright_energy_and_keeps_the_cart_on_the_track():
-    tune = SwingTuning(a_max=0.5 * CP.g, x_guard=0.25)
+    tune = SwingTuning(a_max=0.5 * CP.g, k=6.0, k_x=6.0, k_v=3.0, x_guard=0.25, e0_margin=0.02)
     traj = simulate_law(tune, 12.0)
     e = np.array([energy(CP, th, w) for th, w, *_ in traj])
     depth = -hanging_energy(CP)
@@ -92,7 +92,7 @@ def test_the_law_pumps_the_pendulum_to_the_upright_energy_and_keeps_the_cart_on_
 
 
 def test_the_guard_brakes_a_cart_running_outwards():
-    tune = SwingTuning(a_max=5.0, x_guard=0.25)
+    tune = SwingTuning(a_max=5.0, k=6.0, k_x=6.0, k_v=3.0, x_guard=0.25, e0_margin=0.02)
     assert wanted_acceleration(CP, tune, math.pi, 0.0, 0.2, 1.5) == -5.0  # needs 0.225 m to stop: brake
     assert wanted_acceleration(CP, tune, math.pi, 0.0, -0.2, -1.5) == 5.0
     assert abs(wanted_acceleration(CP, tune, math.pi, 0.0, 0.0, 0.1)) < 5.0  # inside: the law acts

@@ -53,14 +53,15 @@ class SwingTuning:
     """The law's tuning: a_max [m/s^2] the largest acceleration asked for; k [-] the energy gain on
     (E - E0) / (2 m g l) (large: bang-bang until close to E0); k_x [1/s^2], k_v [1/s] the cart centring;
     x_guard [m] the travel the guard keeps the cart inside; e0_margin [-] the target E0 as a fraction of
-    2 m g l above upright (a little extra carries the pendulum through friction to the catch)."""
+    2 m g l above upright (a little extra carries the pendulum through friction to the catch). No defaults
+    here: they live once, in :class:`hil.params.SwingUpTuning` (:meth:`SwingUp.from_params`)."""
 
     a_max: float
-    k: float = 6.0
-    k_x: float = 6.0
-    k_v: float = 3.0
-    x_guard: float = 0.25
-    e0_margin: float = 0.02
+    k: float
+    k_x: float
+    k_v: float
+    x_guard: float
+    e0_margin: float
 
 
 def wanted_acceleration(cp: CartPole, tune: SwingTuning, theta: float, theta_dot: float, x: float,
