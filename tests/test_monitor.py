@@ -79,3 +79,14 @@ def test_a_count_change_starts_a_new_frozen_span():
     assert not any(feed(mon, frozen))
     assert not mon.add(0.011, 0.02, 1e-4, 1e-6, 0.3)  # one count changed: the span starts again
     assert feed(mon, [(0.011, 0.02, 1e-4, 1e-6, 0.3)] * 9) == [False] * 8 + [True]
+
+
+def test_a_spread_within_the_innovations_own_noise_is_not_stuck():
+    """A slow loop: the cart's innovation has a standard deviation of 14 counts, so a range of 4 counts while
+    the counts hold is noise; the same range against a filter that expects 0.3 counts is a frozen encoder."""
+    samples = [(0.01, 0.02, 0.0, (i % 2) * 4 * X_COUNT, 1.0) for i in range(6)]
+    slow = monitor(min_frozen=2)
+    assert not any(slow.add(*s, 0.0, (THETA_COUNT, 14 * X_COUNT)) for s in samples)
+    fast = monitor(min_frozen=2)
+    assert [fast.add(*s, 0.0, (THETA_COUNT, 0.3 * X_COUNT)) for s in samples][1]
+    assert "moved 4 counts" in fast.last_reason

@@ -414,7 +414,7 @@ class Controller:
             x_hat = self.estimator.state
             self._stuck = self.innovations.add(r.theta, r.x, r.theta - x_hat[0], r.x - x_hat[2],
                                                self.estimator.innovation_nis(r.theta, r.x),
-                                               self.sup.force_per_volt * self.u)
+                                               self.sup.force_per_volt * self.u, self.estimator.innovation_sigma())
         self.sample_ok = r.sample is not None and self._innovation_gate(r, now) and self.gate.accept(t, r.theta, r.x)
         if self.sample_ok and self.observer is not None:
             self._observe(r)

@@ -57,8 +57,10 @@ class InnovationMonitor:
     last changed on either axis (the *frozen span*), it says *stuck* when the span is at least
     ``min_frozen`` samples long and
 
-    - the innovation moved by more than ``moving_counts`` counts on either axis: the filter predicts a
-      motion the encoder does not show; or
+    - the innovation moved by more than ``moving_counts`` counts, and by more than ``moving_sigmas`` times
+      its own standard deviation, on either axis: the filter predicts a motion the encoder does not show (in
+      a slow loop one period's prediction spreads over many counts: at 25 Hz the cart's innovation has a
+      standard deviation of about 14 counts, and a range of 4 counts over two samples is noise); or
     - the drive force stayed above ``hold_force`` [N] for the last ``min_frozen`` samples: no dry friction
       holds a cart against that, so a live encoder would have shown it move; or
     - with ``fixed_point`` (a design that assumes no friction) the NIS did not vary over a block of ``block``
@@ -73,6 +75,7 @@ class InnovationMonitor:
     theta_count: float
     x_count: float
     moving_counts: float = 3.0
+    moving_sigmas: float = 6.0
     min_std: float = 0.05
     hold_force: float = math.inf
     min_frozen: int = 20
@@ -95,8 +98,11 @@ class InnovationMonitor:
         self.y_hi = [-math.inf, -math.inf]
 
     def add(self, z_theta: float, z_x: float, y_theta: float, y_x: float, nis: float,
-            force: float = 0.0) -> bool:
-        """Take one sample; True when the frozen span says the encoder is stuck (``last_reason`` says why)."""
+            force: float = 0.0, sigma: tuple[float, float] = (0.0, 0.0)) -> bool:
+        """Take one sample; True when the frozen span says the encoder is stuck (``last_reason`` says why).
+
+        ``sigma``: the standard deviations [rad, m] of the theta and x innovations (the filter's S).
+        """
         if self.z_last != (z_theta, z_x):
             self.z_last = (z_theta, z_x)
             self._new_span()
@@ -110,7 +116,10 @@ class InnovationMonitor:
         n = self.n
         if n < self.min_frozen:
             return False
-        moved = max((self.y_hi[0] - self.y_lo[0]) / self.theta_count, (self.y_hi[1] - self.y_lo[1]) / self.x_count)
+        k = self.moving_sigmas
+        spread_theta, spread_x = self.y_hi[0] - self.y_lo[0], self.y_hi[1] - self.y_lo[1]
+        moved = max(spread_theta / self.theta_count if spread_theta > k * sigma[0] else 0.0,
+                    spread_x / self.x_count if spread_x > k * sigma[1] else 0.0)
         if moved > self.moving_counts:
             self.last_reason = f"the counts did not change in {n} samples while the prediction moved {moved:.0f} counts"
             return True
