@@ -135,6 +135,21 @@ class Proc:
         """True while the child runs."""
         return self.popen.poll() is None
 
+    def own_words(self) -> str:
+        """How the child said it ended: the ``outcome`` (or ``reason``) of its JSON summary, else its last
+        stderr line; empty when it said nothing."""
+        self._out.flush()
+        self._err.flush()
+        with contextlib.suppress(OSError, ValueError):
+            summary = json.loads(self.stdout_path.read_text())
+            if isinstance(summary, dict) and (summary.get("outcome") or summary.get("reason")):
+                return str(summary.get("outcome") or summary.get("reason"))
+        with contextlib.suppress(OSError):
+            lines = [line for line in self.stderr_path.read_text(errors="replace").splitlines() if line.strip()]
+            if lines:
+                return lines[-1].strip()
+        return ""
+
     def cpu_seconds(self) -> float | None:
         """User + system CPU time the child has used so far [s] (Linux ``/proc``), None when gone."""
         try:
@@ -403,7 +418,10 @@ class Scenario:
         p = self.procs.get(proc) if proc else None
         frame = self.monitor.wait_for(predicate, timeout, since=since, alive=p.alive if p else lambda: True)
         if frame is None:
-            why = f"{proc} exited with {p.popen.poll()}" if p and not p.alive() else f"not within {timeout:g} s"
+            why = f"not within {timeout:g} s"
+            if p and not p.alive():
+                words = p.own_words()
+                why = f"{proc} exited with {p.popen.poll()}" + (f" ({words})" if words else "")
             raise ScenarioError(f"{what}: {why}")
         return frame
 
@@ -456,6 +474,10 @@ class Scenario:
     def kill_controller_until_the_watchdog_trips(self, hil: Proc, rig: str) -> None:
         """SIGKILL ``hil`` (event ``kill_hil``) and wait for the driver of ``rig`` to report the watchdog trip
         (event ``watchdog_tripped``)."""
+        if not hil.alive():
+            words = hil.own_words()
+            raise ScenarioError(f"{hil.name} had exited with {hil.popen.poll()} before it was to be killed"
+                                + (f" ({words})" if words else ""))
         mark = self.mark()
         self.run.events["kill_hil"] = hil.signal(signal.SIGKILL)
         hil.wait(10)
