@@ -194,3 +194,6 @@ def test_hil_run_swing_up_stopped_mid_swing_leaves_0_v_and_disable_on_the_bus() 
     assert np.any(tel["mode"] == int(Mode.SWING_UP)) and np.any(np.abs(tel["voltage"]) > 1.0)
     assert node.ctl.mode == Mode.STOPPED and summary["final_mode"] == "stopped"
     assert rig.driver.output() == 0.0 and not rig.driver.enabled  # the last word on the bus was 0 V / disable
+    su = summary["swing_up"]  # the run's summary carries the phases as hil sim's does
+    assert su["start_s"] is not None and 0.0 <= su["start_s"] < 1.5
+    assert su["balance_start_s"] is None and su["swing_up_time_s"] is None  # stopped mid-swing, never caught

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -103,3 +104,33 @@ def test_a_streamed_sim_file_holds_every_cycle_with_the_truth_and_hil_plot_draws
     )
     assert out.returncode == 0, out.stderr
     assert png.stat().st_size > 10_000
+
+
+def test_a_swing_up_is_logged_with_the_observers_full_circle_estimate_and_plotted_with_its_energy(tmp_path):
+    """While swinging, the logged estimate is the one the energy law acts on (theta over the full circle, pi
+    hanging); the plot shades the phases and adds the energy over 2 m g l (-1 hanging, 0 upright)."""
+    import struct
+
+    from hil.app.plot import energy_fraction, phase_spans, plot_run
+
+    res = run_sim(P, cached_design("default"), SimConfig(duration=6.0, theta0=math.pi + 1e-3, swing_up=True))
+    a = res.node.telemetry.array()
+    swinging = (a["mode"] == int(Mode.SWING_UP)) & (a["t"] > a["t"][0] + 0.1)
+    assert swinging.sum() > 1000
+    err = np.remainder(a["theta_est"] - a["theta_true"] + np.pi, 2 * np.pi) - np.pi
+    assert np.max(np.abs(err[swinging])) < 0.05
+    rate_rms = np.sqrt(np.mean((a["theta_dot_est"] - a["theta_dot_true"])[swinging] ** 2))
+    assert rate_rms < 0.1 * np.max(np.abs(a["theta_dot_true"][swinging]))  # the observer's lag, not a restart
+    assert abs(a["theta_est"][swinging][0] - math.pi) < 0.1  # hanging: pi, not a wrapped -pi..pi
+    e = energy_fraction(P.cartpole, a["theta_true"], a["theta_dot_true"])
+    assert abs(e[0] + 1.0) < 0.01 and abs(e[-1]) < 0.01
+    (s0, s1), = phase_spans(a["t"], a["mode"], Mode.SWING_UP)
+    (b0, b1), = phase_spans(a["t"], a["mode"], Mode.BALANCING)
+    assert s0 < s1 < b0 < b1 == a["t"][-1]
+    assert res.summary["swing_up"]["balance_start_s"] == pytest.approx(b0 - a["t"][0] + P.control.rate ** -1, abs=0.01)
+    png = tmp_path / "swing.png"
+    plot_run(a, png, cartpole=P.cartpole)
+    plain = tmp_path / "plain.png"
+    plot_run(a, plain)
+    height = [struct.unpack(">II", p.read_bytes()[16:24])[1] for p in (png, plain)]
+    assert height[0] > height[1]  # the energy panel is there only with the rig's parameters

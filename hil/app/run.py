@@ -11,7 +11,14 @@ from typing import IO, Any
 
 import can
 
-from hil.app.outcome import INTERRUPTED_ENDS, controller_outcome, describe_end, end_reason, is_balanced
+from hil.app.outcome import (
+    INTERRUPTED_ENDS,
+    controller_outcome,
+    describe_end,
+    end_reason,
+    is_balanced,
+    swing_summary,
+)
 from hil.control.controller import Controller, Mode, Supervision
 from hil.control.design import Design
 from hil.control.swingup import SwingUp
@@ -146,6 +153,7 @@ def run_controller(p: RigParams, design: Design, opts: RunOptions, *,
 
     timing = LoopTiming(capacity=0, period=period)
     reason = "end of run"
+    t_start = clock.now()  # the swing-up's phases are timed from here
     try:
         lock = None if opts.lead is None else phase_lock(lambda: node.rig.last_sample_time, period, opts.lead)
         with tuned(opts.tuning):
@@ -158,4 +166,7 @@ def run_controller(p: RigParams, design: Design, opts: RunOptions, *,
         if logger is not None:
             logger.stop()
         io.shutdown()
-    return run_summary(node, timing, time.perf_counter() - wall0, bus=where), node
+    summary = run_summary(node, timing, time.perf_counter() - wall0, bus=where)
+    if ctl.swing is not None:
+        summary["swing_up"] = swing_summary(ctl, t_start)
+    return summary, node

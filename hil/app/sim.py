@@ -32,7 +32,14 @@ from firmware_sim.bus_timing import BusSchedule, QueuedIO, frame_bits, next_upda
 from firmware_sim.faults import Fault
 from firmware_sim.rig import Rig, run_realtime
 from hil import params as params_mod
-from hil.app.outcome import INTERRUPTED_ENDS, controller_outcome, describe_end, end_reason, is_balanced
+from hil.app.outcome import (
+    INTERRUPTED_ENDS,
+    controller_outcome,
+    describe_end,
+    end_reason,
+    is_balanced,
+    swing_summary,
+)
 from hil.control.angles import wrap_angle
 from hil.control.controller import Controller, Supervision
 from hil.control.design import Design
@@ -315,7 +322,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
     summary["sensor_to_actuator_delay_us"] = delay_summary(rig.command_delays)
     summary["rig_differences"] = params_mod.differences(p, rp)
     if cfg.swing_up:
-        summary["swing_up"] = swing_summary(node, t0)
+        summary["swing_up"] = swing_summary(node.ctl, t0)
     return SimResult(node=node, rig=rig, timing=timing, summary=summary)
 
 
@@ -381,21 +388,6 @@ def timing_model(rp: RigParams, cfg: SimConfig, timed: _LockstepBus | None) -> d
             "pwm_update_period_s": rp.driver.update_period, "sample_lead_s": timed.lead,
             "frames_on_wire": sched.sent, "foreign_frames_on_wire": sched.foreign_sent,
             "bus_busy_fraction": sched.busy_time / span if span > 0 else 0.0}
-
-
-def swing_summary(node: ControlNode, t0: float) -> dict[str, Any]:
-    """The swing-up's phases, times from ``t0`` [s]: every swing-up start, each catch attempt (time and
-    outcome: balancing, fell), the balance start, the swing-up time (first start to the last balance start)
-    and the peak |x| [m] while swinging."""
-    ctl = node.ctl
-    start = ctl.swing_start
-    bal = ctl.balance_start if ctl.balance_start is not None and ctl.attempts else None
-    return {"start_s": start - t0 if start is not None else None,
-            "starts_s": [s - t0 for s in ctl.swing_starts],
-            "attempts": [{"t_s": a[0] - t0, "outcome": a[1]} for a in ctl.attempts],
-            "balance_start_s": bal - t0 if bal is not None else None,
-            "swing_up_time_s": bal - start if bal is not None and start is not None else None,
-            "peak_abs_x_m": ctl.swing_peak_x}
 
 
 def delay_summary(delays: list[float]) -> dict[str, float | int]:

@@ -77,3 +77,20 @@ def print_summary(summary: dict[str, Any], as_json: bool) -> None:
         print(dumps_json(summary))
         return
     print("\n".join(summary_lines(summary)))
+
+
+def print_swing_up(summary: dict[str, Any]) -> None:
+    """The swing-up's phases as text lines (nothing without --swing-up)."""
+    su = summary.get("swing_up")
+    if not su:
+        return
+
+    def at(v: float | None) -> str:
+        return "never" if v is None else f"{v:.3f} s"
+
+    print(f"{'swing_up_start':22s} {at(su['start_s'])}")
+    for i, a in enumerate(su["attempts"], 1):
+        print(f"{'catch ' + str(i):22s} {a['t_s']:.3f} s  {a['outcome']}")
+    print(f"{'balance_start':22s} {at(su['balance_start_s'])}")
+    print(f"{'swing_up_time':22s} {at(su['swing_up_time_s'])}")
+    print(f"{'swing_up_peak_abs_x':22s} {su['peak_abs_x_m']:.3f} m")

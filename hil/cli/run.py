@@ -20,7 +20,7 @@ from hil.cli.args import (
     tuning_from_args,
 )
 from hil.cli.design import add_design_arguments, design_from_args
-from hil.cli.report import print_summary
+from hil.cli.report import print_summary, print_swing_up
 
 
 def register(sub: Any) -> argparse.ArgumentParser:
@@ -72,8 +72,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.plot:
         from hil.app.plot import plot_run
 
-        plot_run(node.telemetry.array(), args.plot, title=f"hil run: {p.name}{node.telemetry.window_note()}")
+        plot_run(node.telemetry.array(), args.plot, title=f"hil run: {p.name}{node.telemetry.window_note()}",
+                 cartpole=p.cartpole)
     print_summary(summary, args.json)
+    if not args.json:
+        print_swing_up(summary)
     if stop_reason and summary["final_mode"] != "fault":
         return EXIT_OK
     return EXIT_OK if summary["balanced"] else EXIT_NOT_BALANCED

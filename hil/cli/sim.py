@@ -22,7 +22,7 @@ from hil.cli.args import (
     params_from_args,
 )
 from hil.cli.design import add_design_arguments, design_from_args
-from hil.cli.report import print_summary
+from hil.cli.report import print_summary, print_swing_up
 from hil.errors import HilError
 from hil.params import rig_override
 
@@ -41,23 +41,6 @@ def print_timing_and_rig(summary: dict[str, Any]) -> None:
         print(f"{'sensor_to_actuator_us':22s} p50 {d['p50']:.1f}  max {d['max']:.1f}")
     for diff in summary.get("rig_differences", []):
         print(f"{'rig differs':22s} {diff['key']}: design {diff['design']!r}, rig {diff['rig']!r}")
-
-
-def print_swing_up(summary: dict[str, Any]) -> None:
-    """The swing-up's phases as text lines (nothing without --swing-up)."""
-    su = summary.get("swing_up")
-    if not su:
-        return
-
-    def at(v: float | None) -> str:
-        return "never" if v is None else f"{v:.3f} s"
-
-    print(f"{'swing_up_start':22s} {at(su['start_s'])}")
-    for i, a in enumerate(su["attempts"], 1):
-        print(f"{'catch ' + str(i):22s} {a['t_s']:.3f} s  {a['outcome']}")
-    print(f"{'balance_start':22s} {at(su['balance_start_s'])}")
-    print(f"{'swing_up_time':22s} {at(su['swing_up_time_s'])}")
-    print(f"{'swing_up_peak_abs_x':22s} {su['peak_abs_x_m']:.3f} m")
 
 
 def register(sub: Any) -> argparse.ArgumentParser:
@@ -135,7 +118,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         from hil.app.plot import plot_run
 
         tel = result.node.telemetry
-        plot_run(tel.array(), args.plot, title=f"hil sim: {p.name}, {rate:g} Hz{tel.window_note()}")
+        plot_run(tel.array(), args.plot, title=f"hil sim: {p.name}, {rate:g} Hz{tel.window_note()}",
+                 cartpole=p.cartpole)
     print_summary(result.summary, args.json)
     if not args.json:
         print_timing_and_rig(result.summary)

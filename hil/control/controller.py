@@ -429,6 +429,16 @@ class Controller:
         else:
             self.estimator.skip_update()
 
+    @property
+    def state(self) -> tuple[float, float, float, float]:
+        """The estimate the controller acts on: (theta [rad], theta_dot [rad/s], x [m], x_dot [m/s]). While
+        swinging that is the full-circle observer's (theta over the full circle, pi hanging), else the
+        Kalman filter's (theta wrapped to the nearest upright)."""
+        if self.mode == Mode.SWING_UP and self.observer is not None:
+            o = self.observer
+            return o.theta, o.theta_dot, o.x, o.x_dot
+        return self.estimator.state
+
     def control(self) -> Command:
         """u = -K x_hat, clamped to the driver limit, in BALANCING; the energy law in SWING_UP; 0 V, disabled
         otherwise."""

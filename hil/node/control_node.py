@@ -56,7 +56,7 @@ class ControlNode:
             self._hb_counter = (self._hb_counter + 1) % 256
             self._next_heartbeat = t + self.heartbeat_period
         if self.record:
-            est = ctl.estimator.state
+            est = ctl.state  # the swing observer's while swinging, else the Kalman filter's
             # age at use: from the frame's receive stamp to the end of read, on the loop's clock
             age = t + read_time - r.sample_time if r.sample_time is not None else float("nan")
             self.telemetry.append((

@@ -122,8 +122,8 @@ class RunStats:
                 self.min_abs_x_meas = abs(row[3])
         if self.truth:
             theta, x = wrap_angle(row[16]), row[18]
-        else:
-            theta, x = row[4], row[6]
+        else:  # the estimate: over the full circle while swinging
+            theta, x = wrap_angle(row[4]), row[6]
         self.final_theta, self.final_x = theta, x
         a = abs(theta)
         if a > self.max_abs_theta:
