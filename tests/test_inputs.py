@@ -116,11 +116,10 @@ BAD_INPUTS = [
 ]
 
 
-@pytest.fixture(scope="module")
-def designs(tmp_path_factory) -> dict[str, str]:
-    """Input files: ``hil design --json`` of the default preset, the same without the parameters it was
-    made for, a JSON file that is no design, and two CSV files that are no telemetry."""
-    d = tmp_path_factory.mktemp("designs")
+def input_files(d: Path) -> dict[str, str]:
+    """Write the rows' input files into directory ``d``: ``hil design --json`` of the default preset, the same
+    without the parameters it was made for, a JSON file that is no design, and two CSV files that are no
+    telemetry; returns each row placeholder's path."""
     res = run((*HIL, "design", "--json"), d)
     assert res.returncode == 0, res.stderr
     rep = json.loads(res.stdout)
@@ -132,6 +131,12 @@ def designs(tmp_path_factory) -> dict[str, str]:
     return {"{design}": str(d / "d.json"), "{design_unmarked}": str(d / "unmarked.json"),
             "{design_list}": str(d / "list.json"), "{csv_other}": str(d / "other.csv"),
             "{csv_ragged}": str(d / "ragged.csv")}
+
+
+@pytest.fixture(scope="module")
+def designs(tmp_path_factory) -> dict[str, str]:
+    """The rows' input files (:func:`input_files`), made once for the module."""
+    return input_files(tmp_path_factory.mktemp("designs"))
 
 
 @pytest.mark.parametrize(("argv", "message"), BAD_INPUTS, ids=[" ".join(a[2:]) for a, _ in BAD_INPUTS])
