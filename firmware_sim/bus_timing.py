@@ -210,11 +210,15 @@ class BusSchedule:
         if not 0.0 <= load < 1.0:
             raise ValueError(f"load must be in [0, 1), got {load!r}")
         self.bit_time = 1.0 / bitrate
-        self._pending: list[list[Any]] = []  # [ready, id, seq, duration, deliver]; a handful at most
+        # [ready, id, seq, duration, deliver, args]; a handful at most
+        self._pending: list[list[Any]] = []
         self._seq = 0
         self._free = -math.inf  # the bus is idle from this time on (it has been idle before the run)
-        self._current: list[Any] | None = None  # [end, deliver] of the frame on the wire
+        self._current: list[Any] | None = None  # [end, deliver, args] of the frame on the wire
         self.busy = False
+        # :meth:`next_event`, kept up to date by queue and step (the lock-step loop reads it many times a
+        # cycle: an attribute, not a scan of the waiting frames)
+        self.next_t = math.inf
         self.sent = 0
         self.foreign_sent = 0
         self.busy_time = 0.0
@@ -225,22 +229,34 @@ class BusSchedule:
             self._queue_load(t0)
 
     def _queue_load(self, ready: float) -> None:
-        self._pending.append([ready, self.load_id, -1, self._load_bits * self.bit_time, None])
+        self._pending.append([ready, self.load_id, -1, self._load_bits * self.bit_time, None, ()])
+        self._refresh()
 
-    def queue(self, ready: float, arbitration_id: int, bits: int, deliver: Callable[[float], Any]) -> None:
-        """A frame of ``bits`` bits handed over at ``ready`` [s]; ``deliver(t)`` runs when it has arrived at ``t``."""
+    def queue(self, ready: float, arbitration_id: int, bits: int, deliver: Callable[..., Any], *args: Any) -> None:
+        """A frame of ``bits`` bits handed over at ``ready`` [s]; ``deliver(t, *args)`` runs when it has arrived
+        at ``t``."""
         self._seq += 1
-        self._pending.append([ready, arbitration_id, self._seq, bits * self.bit_time, deliver])
+        self._pending.append([ready, arbitration_id, self._seq, bits * self.bit_time, deliver, args])
+        if self._current is None:
+            start = ready if ready > self._free else self._free
+            if start < self.next_t:
+                self.next_t = start
+
+    def _refresh(self) -> None:
+        """Recompute :attr:`next_t` from the frame on the wire or the waiting frames."""
+        if self._current is not None:
+            self.next_t = self._current[0]
+            return
+        pending = self._pending
+        if not pending:
+            self.next_t = math.inf
+            return
+        first = pending[0][0] if len(pending) == 1 else min(f[0] for f in pending)
+        self.next_t = first if first > self._free else self._free
 
     def next_event(self) -> float:
         """When the next frame ends (``busy``) or the next waiting frame starts [s]; inf when nothing waits."""
-        if self._current is not None:
-            return self._current[0]
-        pending = self._pending
-        if not pending:
-            return math.inf
-        first = pending[0][0] if len(pending) == 1 else min(f[0] for f in pending)
-        return first if first > self._free else self._free
+        return self.next_t
 
     def step(self) -> None:
         """Make the event of :meth:`next_event` happen: deliver the frame that ends, or start the winner."""
@@ -248,21 +264,23 @@ class BusSchedule:
         if cur is not None:
             self._current = None
             self.busy = False
-            self._free = cur[0]
+            end = self._free = cur[0]
+            self._refresh()
             if cur[1] is not None:
                 self.sent += 1
-                cur[1](cur[0])
+                cur[1](end, *cur[2])
             return
-        start = self.next_event()
+        start = self.next_t
         if start == math.inf:
             return
         best = None
         for f in self._pending:
-            if f[0] <= start and (best is None or (f[1], f[2]) < (best[1], best[2])):
+            if f[0] <= start and (best is None or f[1] < best[1] or (f[1] == best[1] and f[2] < best[2])):
                 best = f
         assert best is not None
         self._pending.remove(best)
-        self._current = [start + best[3], best[4]]
+        self._current = [start + best[3], best[4], best[5]]
+        self.next_t = start + best[3]
         self.busy = True
         self.busy_time += best[3]
         if best[4] is None:  # the foreign node offers its next frame a period after this one was due
@@ -302,28 +320,25 @@ class QueuedIO:
         """Queue one classic 11-bit data frame at ``self.t``."""
         if type(data) is not bytes:
             data = bytes(data)  # the sender may reuse its buffer before the frame goes out
-        send, arrived = self.io.send, self.arrived
-
-        def deliver(t: float) -> None:
-            send(arbitration_id, data)
-            if arrived is not None:
-                arrived(t)
-
-        self.schedule.queue(self.t, arbitration_id, frame_bits(arbitration_id, data), deliver)
+        self.schedule.queue(self.t, arbitration_id, frame_bits(arbitration_id, data), self._deliver, arbitration_id,
+                            data)
         return True
+
+    def _deliver(self, t: float, arbitration_id: int, data: bytes) -> None:
+        self.io.send(arbitration_id, data)
+        if self.arrived is not None:
+            self.arrived(t)
 
     def send_message(self, msg: can.Message) -> bool:
         """Queue any python-can message (error frames win arbitration: they do not take part in it)."""
         prio = -1 if msg.is_error_frame else msg.arbitration_id
-        send, arrived = self.io.send_message, self.arrived
-
-        def deliver(t: float) -> None:
-            send(msg)
-            if arrived is not None:
-                arrived(t)
-
-        self.schedule.queue(self.t, prio, message_bits(msg), deliver)
+        self.schedule.queue(self.t, prio, message_bits(msg), self._deliver_message, msg)
         return True
+
+    def _deliver_message(self, t: float, msg: can.Message) -> None:
+        self.io.send_message(msg)
+        if self.arrived is not None:
+            self.arrived(t)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.io, name)

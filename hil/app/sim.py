@@ -142,7 +142,7 @@ class _LockstepBus:
         end = t + 1e-12
         tr = rig.next_due()  # changes only when the rig ticks
         while True:
-            tb = sched.next_event()
+            tb = sched.next_t
             tp = polls[0] if polls else math.inf
             if tr <= end and tr <= tb and tr <= tp:
                 rig_tx.t = tr

@@ -16,6 +16,8 @@ from collections.abc import Callable, Iterable
 
 import can
 
+from hil.transport.inproc import InProcessBus
+
 # linux/can/error.h: error classes in the error frame's ID, controller status in data[1]
 _ERR_CLASSES = ((0x001, "TX timeout"), (0x002, "lost arbitration"), (0x004, "controller problem"),
                 (0x008, "protocol violation"), (0x010, "transceiver"), (0x020, "no ACK"),
@@ -85,6 +87,8 @@ class FrameIO:
         self.accept_ids = None if accept_ids is None else frozenset(accept_ids)
         self._sent_recently: deque[tuple[int, bytes]] = deque(maxlen=16)
         self._sent_ids: set[int] = set()  # only frames on these IDs can be our own echoes
+        # hil-inproc hands a bus its own frames only with receive_own_messages: no echo to watch for
+        self._echoes = not isinstance(bus, InProcessBus) or bus.receive_own_messages
         self.stats: Counter[str] = Counter()
         self.last_error: str | None = None
         self.last_tx_error: str | None = None
@@ -117,8 +121,9 @@ class FrameIO:
             self.last_error = self.last_tx_error = f"send 0x{arbitration_id:03X}: {err}"
             return False
         self.stats["tx"] += 1
-        self._sent_recently.append((arbitration_id, bytes(data)))
-        self._sent_ids.add(arbitration_id)
+        if self._echoes:
+            self._sent_recently.append((arbitration_id, bytes(data)))
+            self._sent_ids.add(arbitration_id)
         if self.listener is not None:  # a copy: the bus may have handed msg itself to a receiver (hil-inproc)
             seen = copy_message(msg)
             seen.timestamp = self._time_source() if self._time_source is not None else msg.timestamp

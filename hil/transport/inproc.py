@@ -112,13 +112,16 @@ class InProcessBus(can.BusABC):
             raise can.CanOperationError("the bus is shut down")
         msg.timestamp = time.time()
         msg.channel = self.channel
-        first = True
-        for peer in self._peers:
-            if first:
-                peer._deliver(msg)
-                first = False
-            else:
-                peer._deliver(_copy(msg))
+        peers = self._peers
+        if not peers:
+            return
+        first = peers[0]  # _deliver written out for the first receiver: the lock-step sim has just one
+        first._queue.append(msg)
+        if first._waiting:
+            with first._cond:
+                first._cond.notify()
+        for peer in peers[1:]:
+            peer._deliver(_copy(msg))
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """The next queued frame that passes the filters, waiting up to ``timeout`` [s] (None: forever)."""
