@@ -414,11 +414,19 @@ class Plant:
         if h == self._phi_h:  # the substep of the last call: the common case
             return self._phi_last
         got = self._phi_cache.get(h)
-        if got is None:
+        if got is None:  # h differs in its last bits from call to call: this runs about every other advance
             z = -h * self.drive.R / self.drive.L
-            p1, p2, p3 = phi(z)
-            e2 = math.exp(0.5 * z)
-            got = (e2, phi(0.5 * z)[0], e2 * e2, p1 - 3.0 * p2 + 4.0 * p3, 2.0 * p2 - 4.0 * p3, 4.0 * p3 - p2)
+            hz = 0.5 * z
+            if abs(hz) >= 0.5:  # phi's closed forms written out (the same operations): no series, no calls
+                p1 = math.expm1(z) / z
+                p2 = (p1 - 1.0) / z
+                p3 = (p2 - 0.5) / z
+                q1 = math.expm1(hz) / hz
+            else:
+                p1, p2, p3 = phi(z)
+                q1 = phi(hz)[0]
+            e2 = math.exp(hz)
+            got = (e2, q1, e2 * e2, p1 - 3.0 * p2 + 4.0 * p3, 2.0 * p2 - 4.0 * p3, 4.0 * p3 - p2)
             if len(self._phi_cache) > 64:
                 self._phi_cache.clear()
             self._phi_cache[h] = got

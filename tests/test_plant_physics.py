@@ -465,3 +465,17 @@ def test_one_advance_is_its_substeps_one_by_one_through_end_stop_impacts(th, w, 
         for _ in range(n):
             many._substep(dt / n, voltage, 0.0)
         assert dataclasses.astuple(one.s) == dataclasses.astuple(many.s)
+
+
+@settings(max_examples=200, deadline=None)
+@given(h=st.floats(1e-7, 5e-3))
+def test_the_electrical_factors_of_a_substep_are_phis_closed_forms_bit_for_bit(h):
+    """The substep's exponential factors, written out for speed, are the same numbers as :func:`phi` gives."""
+    from firmware_sim.plant import phi
+
+    pl = Plant(rig(L=180e-6))
+    d = pl.drive
+    z = -h * d.R / d.L
+    p1, p2, p3 = phi(z)
+    e2 = math.exp(0.5 * z)
+    assert pl._phis(h) == (e2, phi(0.5 * z)[0], e2 * e2, p1 - 3.0 * p2 + 4.0 * p3, 2.0 * p2 - 4.0 * p3, 4.0 * p3 - p2)

@@ -122,6 +122,20 @@ def _crc_table() -> list[int]:
 _CRC_TABLE = _crc_table()
 
 
+def _crc_pair_table() -> list[int]:
+    """Two payload bytes a lookup: entry ``(b1 << 8) | x`` is the register after feeding byte x ^ r, then b1.
+
+    A little-endian payload word's 16-bit chunk k is ``(d[2k+1] << 8) | d[2k]``; xor-ing the register r into
+    its low byte gives the index, so the CRC walks the word a chunk at a time (no bytes object, half the
+    lookups).
+    """
+    t = _CRC_TABLE
+    return [t[t[j & 0xFF] ^ (j >> 8)] for j in range(1 << 16)]
+
+
+_CRC_PAIRS = _crc_pair_table()
+
+
 @dataclass(frozen=True, slots=True)
 class _Field:
     """One signal's place in the payload, compiled from the DBC (little-endian integer signals)."""
@@ -191,7 +205,8 @@ class _MessageCodec:
         """Python source of this message's ``encode(rec) -> bytes`` and ``decode(data) -> record``.
 
         Generated from the layout: every start bit, mask, scale, offset and limit is a literal, the CRC
-        is the table walk unrolled over the payload bytes. Nothing in it is written by hand per message.
+        is the table walk unrolled over the payload, two bytes a lookup. Nothing in it is written by hand per
+        message.
         """
         enc = ["def encode(rec):"]
         parts = []
@@ -205,7 +220,8 @@ class _MessageCodec:
             parts.append(f"(({raw} & {f.mask:#x}) << {f.start})")
         enc.append(f"    word = {' | '.join(parts) or '0'}")
         if self.crc is not None:
-            enc.append(f"    word |= crc(word) << {self.crc.start}")
+            enc += self._crc_lines("word", "c")
+            enc.append(f"    word |= c << {self.crc.start}")
         enc.append(f"    return word.to_bytes({self.length}, 'little')")
 
         dec = ["def decode(data):",
@@ -214,7 +230,8 @@ class _MessageCodec:
                f" + {f', expected {self.length}'!r}, 'bad_length')",
                "    word = int.from_bytes(data, 'little')"]
         if self.crc is not None:
-            dec += [f"    if (word >> {self.crc.start}) & {self.crc.mask:#x} != crc(word):",
+            dec += self._crc_lines("word", "c")
+            dec += [f"    if (word >> {self.crc.start}) & {self.crc.mask:#x} != c:",
                     f"        raise ProtocolError({f'{self.name} (0x{self.frame_id:03X}): CRC mismatch'!r}, 'bad_crc')"]
         args: list[str] = []
         for n, (attr, f) in enumerate(self.layout):
@@ -230,17 +247,26 @@ class _MessageCodec:
         for index, value in self.fixed_args:
             args.insert(index, repr(value))
         dec.append(f"    return record({', '.join(args)})")
+        return "\n".join(enc + dec) + "\n"
 
-        crc = []
-        if self.crc is not None:
-            crc = ["def crc(word):", f"    d = (word & {self.crc_clear & ((1 << 8 * self.length) - 1):#x})"
-                   f".to_bytes({self.length}, 'little')", f"    r = {self.crc_register}"]
-            crc += [f"    r = table[r ^ d[{k}]]" for k in range(self.length)]
-            crc.append("    return r ^ 0xFF")
-        return "\n".join(crc + enc + dec) + "\n"
+    def _crc_lines(self, word: str, out: str) -> list[str]:
+        """Source lines that set ``out`` to :meth:`crc_of` of the payload ``word``: the register starts after
+        the ID bytes, takes the payload two bytes a lookup (:data:`_CRC_PAIRS`), an odd last byte alone."""
+        assert self.crc is not None
+        lines = [f"    w = {word} & {self.crc_clear & ((1 << 8 * self.length) - 1):#x}", f"    r = {self.crc_register}"]
+        for k in range(self.length // 2):
+            chunk = "w" if k == 0 else f"(w >> {16 * k})"
+            if 2 * k + 2 < self.length:
+                chunk += " & 0xffff"
+            lines.append(f"    r = pairs[({chunk}) ^ r]")
+        if self.length % 2:
+            lines.append(f"    r = table[r ^ (w >> {8 * (self.length - 1)})]")
+        lines.append(f"    {out} = r ^ 0xFF")
+        return lines
 
     def _compile(self) -> tuple[Callable[[Record], bytes], Callable[[bytes | bytearray], Record]]:
-        namespace: dict[str, object] = {"ProtocolError": ProtocolError, "record": self.record, "table": _CRC_TABLE}
+        namespace: dict[str, object] = {"ProtocolError": ProtocolError, "record": self.record, "table": _CRC_TABLE,
+                                        "pairs": _CRC_PAIRS}
         exec(compile(self.source(), f"<codec {self.name}>", "exec"), namespace)
         return namespace["encode"], namespace["decode"]  # type: ignore[return-value]
 
@@ -328,14 +354,22 @@ class Codec:
         ``is_error_frame``, ``is_remote_frame``, ``is_extended_id``). Drop reasons: ``error_frame``,
         ``remote``, ``extended`` and :meth:`decode`'s.
         """
-        if getattr(frame, "is_error_frame", False):
+        try:  # a python-can Message has all three: read them straight, the getattr defaults are for others
+            error, remote, extended = frame.is_error_frame, frame.is_remote_frame, frame.is_extended_id  # type: ignore[attr-defined]
+        except AttributeError:
+            error, remote, extended = (getattr(frame, a, False) for a in ("is_error_frame", "is_remote_frame",
+                                                                           "is_extended_id"))
+        if error:
             return None, "error_frame"
-        if getattr(frame, "is_remote_frame", False):
+        if remote:
             return None, "remote"
-        if getattr(frame, "is_extended_id", False):
+        if extended:
             return None, "extended"
+        mc = self._by_id.get(frame.arbitration_id)  # type: ignore[attr-defined]
         try:
-            return self.decode(frame.arbitration_id, frame.data), "ok"
+            if mc is not None and mc.record is not Heartbeat:  # decode's common case, without the call
+                return mc.decode(frame.data), "ok"  # type: ignore[attr-defined]
+            return self.decode(frame.arbitration_id, frame.data), "ok"  # type: ignore[attr-defined]
         except ProtocolError as err:
             return None, err.reason
 
