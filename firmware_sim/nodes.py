@@ -74,6 +74,7 @@ class EncoderNode(_Sender):
         self.sent: Counter[str] = Counter()
         self.last_sample: EncoderSample | None = None
         self.sample_times = [math.nan] * 256  # when the sample of each counter value was taken [s]
+        self._sample_id, self._encode_sample = codec.encoder(EncoderSample)
 
     def make_sample(self, x: float, theta: float) -> EncoderSample:
         """The next sample for true position x [m] and angle theta [rad] (pure; advances the counter)."""
@@ -86,9 +87,11 @@ class EncoderNode(_Sender):
         """Send what is due at ``now``; True when a sample went out."""
         sent_sample = False
         if self.sample_due.due(now):
-            self.last_sample = self.make_sample(x, theta)
-            self.sample_times[self.last_sample.counter] = now
-            self.send(self.last_sample, "EncoderSample")
+            sample = self.last_sample = self.make_sample(x, theta)
+            self.sample_times[sample.counter] = now
+            # _Sender.send with the encoder looked up once: a sample goes out every period
+            self.sent["EncoderSample" if self.io.send(self._sample_id, self._encode_sample(sample))
+                      else "EncoderSample_failed"] += 1
             sent_sample = True
         if self.heartbeat_due.due(now):
             self.send(Heartbeat("encoder", NodeState.ACTIVE, self.hb_counter), "HeartbeatEncoder")

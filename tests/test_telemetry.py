@@ -103,3 +103,18 @@ def test_a_streamed_sim_file_holds_every_cycle_with_the_truth_and_hil_plot_draws
     )
     assert out.returncode == 0, out.stderr
     assert png.stat().st_size > 10_000
+
+
+@settings(max_examples=200, deadline=None)
+@given(theta=st.floats(-1e4, 1e4), est=st.floats(-10.0, 10.0))
+def test_the_statistics_judge_the_true_angle_wrapped_as_wrap_angle_wraps_it(theta, est):
+    """The row's true angle is wrapped to the nearest upright (whole turns of a swing-up do not count), the
+    same number wrap_angle gives; the estimate's error while balancing counts no whole turns either."""
+    tel = Telemetry(truth=True)
+    tel.append((0.0, int(Mode.BALANCING), 0.0, 0.0, est, 0.0, 0.0, 0.0, 1.0, 1.0, 0, 1e-4, 1e-5, 1e-5, 1e-5, 1e-5))
+    tel.add_truth((theta, 0.0, 0.0, 0.0), 1.0)
+    tel.close()
+    st_ = tel.stats
+    assert st_.final_theta == wrap_angle(theta) and st_.max_abs_theta == abs(wrap_angle(theta))
+    assert math.isclose(st_.estimate_rms_error()["theta"], abs(math.remainder(est - theta, 2.0 * math.pi)),
+                        rel_tol=1e-12, abs_tol=1e-12)

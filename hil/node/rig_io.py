@@ -79,14 +79,16 @@ class RigInterface:
         self.heartbeats: dict[str, float] = {}
         self._io_faults = 0
         self.tx_failures_in_row = 0
+        self._command_id, self._encode_command = codec.encoder(MotorCommand)
 
     def read(self, now: float) -> Reading:
         """Drain the bus at ``now``; the newest accepted encoder sample and the latest status."""
         r = Reading()
-        while (frame := self.io.recv(0.0)) is not None:
-            rec, reason = self.codec.classify(frame)
-            if self.observer is not None:
-                self.observer(reason if rec is None else self._names[frame.arbitration_id], rec, frame.timestamp)
+        recv, classify, observer = self.io.recv, self.codec.classify, self.observer
+        while (frame := recv(0.0)) is not None:
+            rec, reason = classify(frame)
+            if observer is not None:
+                observer(reason if rec is None else self._names[frame.arbitration_id], rec, frame.timestamp)
             if rec is None:
                 self.rx[reason] += 1
                 if reason == "error_frame":
@@ -134,15 +136,14 @@ class RigInterface:
 
     def write(self, now: float, voltage: float, enable: bool, sample_ref: int = 0) -> bool:
         """Send one MotorCommand; a value the codec refuses becomes 0 V / disable. False if not sent."""
-        cmd = MotorCommand(voltage=round(voltage, 3), enable=enable, counter=self.command_counter,
-                           sample_ref=sample_ref)
+        cmd = MotorCommand(round(voltage, 3), enable, self.command_counter, sample_ref)
         try:
-            arb, data = self.codec.encode(cmd)
+            data = self._encode_command(cmd)
         except ValueError:
             self.tx["refused_value"] += 1
-            arb, data = self.codec.encode(MotorCommand(0.0, False, self.command_counter, sample_ref))
+            data = self._encode_command(MotorCommand(0.0, False, self.command_counter, sample_ref))
         self.command_counter = next_counter(self.command_counter, 4)
-        ok = self.io.send(arb, data)
+        ok = self.io.send(self._command_id, data)
         self.tx_failures_in_row = 0 if ok else self.tx_failures_in_row + 1
         self.tx["MotorCommand" if ok else "MotorCommand_failed"] += 1
         return ok

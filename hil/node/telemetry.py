@@ -20,7 +20,6 @@ from typing import IO
 
 import numpy as np
 
-from hil.control.angles import wrap_angle
 from hil.control.controller import Mode
 
 COLUMNS = (
@@ -35,6 +34,9 @@ DEFAULT_WINDOW_S = 30.0  # run time kept in memory for the plot [s]
 FLUSH_PERIOD_S = 1.0  # the telemetry file is flushed at least this often, in run time [s]
 
 _BALANCING = int(Mode.BALANCING)
+_TWO_PI = 2.0 * math.pi  # wrap_angle's constant: the same wrapped angle, bit for bit, without the call
+_PI = math.pi
+_floor, _log10 = math.floor, math.log10
 _SETTLE_BAND = math.radians(0.5)  # as hil.app.outcome.SETTLE_BAND (the node layer sits below app)
 
 
@@ -60,8 +62,9 @@ class LogHistogram:
             self.min = v
         if v > self.max:
             self.max = v
-        i = int((math.log10(v) - self._log_lo) * self.per_decade) if v > self.lo else 0
-        self.counts[min(i, len(self.counts) - 1)] += 1
+        i = int((_log10(v) - self._log_lo) * self.per_decade) if v > self.lo else 0
+        counts = self.counts
+        counts[i if i < len(counts) else -1] += 1
 
     def percentile(self, q: float) -> float:
         """The ``q`` th percentile (0-100) of the values counted: the centre of its bin, clamped to the
@@ -120,8 +123,10 @@ class RunStats:
                 self.min_abs_theta_meas = abs(row[2])
             if abs(row[3]) < self.min_abs_x_meas:
                 self.min_abs_x_meas = abs(row[3])
-        if self.truth:
-            theta, x = wrap_angle(row[16]), row[18]
+        truth = self.truth
+        if truth:
+            theta = row[16]
+            theta, x = theta - _TWO_PI * _floor((theta + _PI) / _TWO_PI), row[18]  # wrap_angle, written out
         else:
             theta, x = row[4], row[6]
         self.final_theta, self.final_x = theta, x
@@ -138,14 +143,17 @@ class RunStats:
             self.settled_since = t
         self.compute.add(row[12] + row[13] + row[14] + row[15])
         self.sample_age.add(row[11])
-        if self.truth and row[1] == _BALANCING:
+        if truth and row[1] == _BALANCING:
             self.balancing_rows += 1
             e = self._err_sq
-            for i in range(4):
-                d = row[4 + i] - row[16 + i]
-                if i == 0:  # the truth counts whole turns (a swing-up may come up on the far side)
-                    d = math.remainder(d, 2.0 * math.pi)
-                e[i] += d * d
+            d = math.remainder(row[4] - row[16], _TWO_PI)  # the truth counts whole turns (a far-side swing-up)
+            e[0] += d * d
+            d = row[5] - row[17]
+            e[1] += d * d
+            d = row[6] - row[18]
+            e[2] += d * d
+            d = row[7] - row[19]
+            e[3] += d * d
 
     def settle_time(self) -> float | None:
         """From the first row until |theta| stays below the settle band to the end [s]; None if it never

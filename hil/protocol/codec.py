@@ -333,6 +333,12 @@ class Codec:
         mc = self._by_type.get(type(rec)) or self._codec_for(rec)  # a heartbeat's message depends on its node
         return mc.frame_id, mc.encode(rec)
 
+    def encoder(self, record_type: type) -> tuple[int, Callable[[Record], bytes]]:
+        """(arbitration ID, ``encode(record) -> payload``) of a record type with one message (not Heartbeat),
+        looked up once for a sender's hot path; ``encode`` raises as :meth:`encode` does."""
+        mc = self._by_type[record_type]
+        return mc.frame_id, mc.encode
+
     def crc_bits(self, arbitration_id: int) -> range:
         """The payload bit positions (little-endian bit numbering) of a message's CRC field; empty without one."""
         crc = self._by_id[arbitration_id].crc
