@@ -331,7 +331,7 @@ def phi(z: float) -> tuple[float, float, float]:
     return p1, p2, (p2 - 0.5) / z
 
 
-@dataclass
+@dataclass(slots=True)
 class PlantState:
     """The plant's mutable state: mechanics, armature current [A], end-stop contact (-1, 0, +1), time [s].
 

@@ -96,15 +96,15 @@ class Rig:
 
     def advance_to(self, now: float) -> None:
         """Integrate the physics up to ``now`` [s] with the driver's present output."""
-        dt = now - self.plant.s.t
+        s = self.plant.s
+        dt = now - s.t
         if self.hold != "off":
             self._update_hold()
         if dt > 0 and self.held:
-            self.plant.s.t = now
+            s.t = now
         elif dt > 0:
-            v = self.driver.output(self.plant.s.at_stop)
-            self.plant.advance(dt, v, self._disturbance)
-            self.plant.s.t = now  # no drift from summing substeps
+            self.plant.advance(dt, self.driver.output(s.at_stop), self._disturbance)
+            s.t = now  # no drift from summing substeps
 
     def tick(self, now: float) -> None:
         """Advance to ``now``, run the driver's watchdog and send every frame that is due."""

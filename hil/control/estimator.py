@@ -119,8 +119,9 @@ class StateEstimator:
             return
         if self._full_left == 0 and self.steady_allowed:
             self._hand_over()
-        if self.float_path and self.steady:
-            xs, y0, y1 = self._steady_update(self._floats(), theta, x)
+        if self._full_left < 0 and self.float_path and self.steady_allowed:  # steady, in floats
+            xs = self._xs
+            xs, y0, y1 = self._steady_update(xs if xs is not None else self._floats(), theta, x)
             self._xs = xs
             S = self._S_inv
             self.nis = S[0][0] * y0 * y0 + 2.0 * S[0][1] * y0 * y1 + S[1][1] * y1 * y1
@@ -173,8 +174,9 @@ class StateEstimator:
             return
         if self._full_left == 0 and self.steady_allowed:
             self._hand_over()
-        if self.float_path and self.steady:
-            xs = self._xs = self._steady_predict(self._floats(), u)
+        if self._full_left < 0 and self.float_path and self.steady_allowed:  # steady, in floats
+            xs = self._xs
+            xs = self._xs = self._steady_predict(xs if xs is not None else self._floats(), u)
             self.state = (xs[0], xs[1], xs[2], xs[3])
             if self._n == 5:
                 self.disturbance = xs[4]
