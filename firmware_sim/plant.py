@@ -171,113 +171,77 @@ def compile_free_step(c: Coefficients, fr: Friction, drive: Drive, i_limit: floa
     terms are zero here); it spares the four calls a step, the largest cost left in the integrator.
     ``phis(h)`` gives the electrical pole's exponential and phi factors (``Plant._phis``). The current
     limit is applied by comparisons that give what :func:`clamp` gives (NaN becomes the limit, as there).
+    The function is generated (:func:`free_step_source`) for this plant: the constants are literals and
+    the branches on the inductance and the current limit are decided once, not in every stage.
     """
-    a11, ml, jp, mgl, b = c
-    pd = fr.pivot_damping
-    kf, ke, R, L = motor_force(drive, 1.0), back_emf(drive, 1.0), drive.R, drive.L
-    lim = i_limit
-    sin, cos = math.sin, math.cos
+    scope: dict[str, object] = {"sin": math.sin, "cos": math.cos, "nan": math.nan}
+    exec(compile(free_step_source(c, fr, drive, i_limit), "<free step>", "exec"), scope)
+    return scope["make"](phis)  # type: ignore[operator, no-any-return]
 
-    last_h, last_phis = math.nan, ()  # the substep repeats: its factors are kept here, spared the call
 
-    def step(y: Full, h: float, voltage: float, disturbance: float) -> Full:
-        nonlocal last_h, last_phis
-        th, w, x, v, i = y
-        hh2 = 0.5 * h
-        if L > 0:
-            if h != last_h:
-                last_h, last_phis = h, phis(h)
-            e2, p1h, ez, c1, c23, c4 = last_phis
-            hh = hh2 * p1h
-        # stage 1
-        if L == 0:
-            i = (voltage - ke * v) / R
-            if lim > 0:
-                if not i <= lim:
-                    i = lim
-                elif i < -lim:
-                    i = -lim
-        sn = sin(th)
-        r1 = kf * i + disturbance - b * v + ml * w * w * sn
-        r2 = mgl * sn - pd * w
-        a12 = ml * cos(th)
-        det = a11 * jp - a12 * a12
-        a1, b1 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
-        th2, w2, v2 = th + hh2 * w, w + hh2 * a1, v + hh2 * b1
-        # stage 2
-        if L > 0:
-            n1 = (voltage - ke * v) / L
-            i2 = e2 * i + hh * n1
-            if lim > 0:
-                if not i2 <= lim:
-                    i2 = lim
-                elif i2 < -lim:
-                    i2 = -lim
-        else:
-            i2 = (voltage - ke * v2) / R
-            if lim > 0:
-                if not i2 <= lim:
-                    i2 = lim
-                elif i2 < -lim:
-                    i2 = -lim
-        sn = sin(th2)
-        r1 = kf * i2 + disturbance - b * v2 + ml * w2 * w2 * sn
-        r2 = mgl * sn - pd * w2
-        a12 = ml * cos(th2)
-        det = a11 * jp - a12 * a12
-        a2, b2 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
-        th3, w3, v3 = th + hh2 * w2, w + hh2 * a2, v + hh2 * b2
-        # stage 3
-        if L > 0:
-            n2 = (voltage - ke * v2) / L
-            i3 = e2 * i + hh * n2
-        else:
-            i3 = (voltage - ke * v3) / R
-        if lim > 0:
-            if not i3 <= lim:
-                i3 = lim
-            elif i3 < -lim:
-                i3 = -lim
-        sn = sin(th3)
-        r1 = kf * i3 + disturbance - b * v3 + ml * w3 * w3 * sn
-        r2 = mgl * sn - pd * w3
-        a12 = ml * cos(th3)
-        det = a11 * jp - a12 * a12
-        a3, b3 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
-        th4, w4, v4 = th + h * w3, w + h * a3, v + h * b3
-        # stage 4
-        if L > 0:
-            n3 = (voltage - ke * v3) / L
-            i4 = e2 * i2 + hh * (2.0 * n3 - n1)
-        else:
-            i4 = (voltage - ke * v4) / R
-        if lim > 0:
-            if not i4 <= lim:
-                i4 = lim
-            elif i4 < -lim:
-                i4 = -lim
-        sn = sin(th4)
-        r1 = kf * i4 + disturbance - b * v4 + ml * w4 * w4 * sn
-        r2 = mgl * sn - pd * w4
-        a12 = ml * cos(th4)
-        det = a11 * jp - a12 * a12
-        a4, b4 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
-        k = h / 6.0
-        v_new = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-        if L > 0:
-            n4 = (voltage - ke * v4) / L
-            i_new = ez * i + h * (c1 * n1 + c23 * (n2 + n3) + c4 * n4)
-        else:
-            i_new = (voltage - ke * v_new) / R
-        if lim > 0:
-            if not i_new <= lim:
-                i_new = lim
-            elif i_new < -lim:
-                i_new = -lim
-        return (th + k * (w + 2.0 * w2 + 2.0 * w3 + w4), w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
-                x + k * (v + 2.0 * v2 + 2.0 * v3 + v4), v_new, i_new)
+def free_step_source(c: Coefficients, fr: Friction, drive: Drive, i_limit: float) -> str:
+    """Python source of ``make(phis) -> step`` for :func:`compile_free_step`: every constant a literal
+    (``repr``, exact), only the branches this plant takes (inductance > 0 or quasi-static, a current limit or
+    none)."""
+    a11, ml, jp, mgl, b = (repr(float(v)) for v in c)
+    pd = repr(float(fr.pivot_damping))
+    kf, ke, R, L = (repr(float(v)) for v in (motor_force(drive, 1.0), back_emf(drive, 1.0), drive.R, drive.L))
+    inductive, lim = drive.L > 0, float(i_limit)
 
-    return step
+    def clamp_lines(var: str) -> list[str]:
+        if not lim > 0:
+            return []
+        return [f"        if not {var} <= {lim!r}:", f"            {var} = {lim!r}",
+                f"        elif {var} < {-lim!r}:", f"            {var} = {-lim!r}"]
+
+    def quasi(var: str, v: str) -> list[str]:
+        return [f"        {var} = (voltage - {ke} * {v}) / {R}", *clamp_lines(var)]
+
+    def stage(n: str, th: str, w: str, v: str, i: str) -> list[str]:
+        return [f"        sn = sin({th})",
+                f"        r1 = {kf} * {i} + disturbance - {b} * {v} + {ml} * {w} * {w} * sn",
+                f"        r2 = {mgl} * sn - {pd} * {w}",
+                f"        a12 = {ml} * cos({th})",
+                f"        det = {a11} * {jp} - a12 * a12",
+                f"        a{n}, b{n} = ({a11} * r2 - a12 * r1) / det, ({jp} * r1 - a12 * r2) / det"]
+
+    out = ["def make(phis):", "    last_h, last_phis = nan, ()", "",
+           "    def step(y, h, voltage, disturbance):", "        nonlocal last_h, last_phis",
+           "        th, w, x, v, i = y", "        hh2 = 0.5 * h"]
+    if inductive:
+        out += ["        if h != last_h:", "            last_h, last_phis = h, phis(h)",
+                "        e2, p1h, ez, c1, c23, c4 = last_phis", "        hh = hh2 * p1h"]
+    else:
+        out += quasi("i", "v")
+    out += stage("1", "th", "w", "v", "i")
+    out.append("        th2, w2, v2 = th + hh2 * w, w + hh2 * a1, v + hh2 * b1")
+    if inductive:
+        out += [f"        n1 = (voltage - {ke} * v) / {L}", "        i2 = e2 * i + hh * n1", *clamp_lines("i2")]
+    else:
+        out += quasi("i2", "v2")
+    out += stage("2", "th2", "w2", "v2", "i2")
+    out.append("        th3, w3, v3 = th + hh2 * w2, w + hh2 * a2, v + hh2 * b2")
+    if inductive:
+        out += [f"        n2 = (voltage - {ke} * v2) / {L}", "        i3 = e2 * i + hh * n2", *clamp_lines("i3")]
+    else:
+        out += quasi("i3", "v3")
+    out += stage("3", "th3", "w3", "v3", "i3")
+    out.append("        th4, w4, v4 = th + h * w3, w + h * a3, v + h * b3")
+    if inductive:
+        out += [f"        n3 = (voltage - {ke} * v3) / {L}", "        i4 = e2 * i2 + hh * (2.0 * n3 - n1)",
+                *clamp_lines("i4")]
+    else:
+        out += quasi("i4", "v4")
+    out += stage("4", "th4", "w4", "v4", "i4")
+    out += ["        k = h / 6.0", "        v_new = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)"]
+    if inductive:
+        out += [f"        n4 = (voltage - {ke} * v4) / {L}",
+                "        i_new = ez * i + h * (c1 * n1 + c23 * (n2 + n3) + c4 * n4)", *clamp_lines("i_new")]
+    else:
+        out += quasi("i_new", "v_new")
+    out += ["        return (th + k * (w + 2.0 * w2 + 2.0 * w3 + w4), w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4),",
+            "                x + k * (v + 2.0 * v2 + 2.0 * v3 + v4), v_new, i_new)", "", "    return step"]
+    return "\n".join(out) + "\n"
 
 
 def holding_loads(c: Coefficients, fr: Friction, theta: float, theta_dot: float, x_dot: float, force: float,
