@@ -93,7 +93,7 @@ class EncoderNode(_Sender):
             self.sent["EncoderSample" if self.io.send(self._sample_id, self._encode_sample(sample))
                       else "EncoderSample_failed"] += 1
             sent_sample = True
-        if self.heartbeat_due.due(now):
+        if now + 1e-12 >= self.heartbeat_due.next and self.heartbeat_due.due(now):  # 10 Hz: test before the call
             self.send(Heartbeat("encoder", NodeState.ACTIVE, self.hb_counter), "HeartbeatEncoder")
             self.hb_counter = next_counter(self.hb_counter, 8)
         return sent_sample
@@ -147,10 +147,11 @@ class DriverNode(_Sender):
     def tick(self, now: float, current: float, at_stop: int, current_limited: bool = False) -> None:
         """Run the watchdog and send what is due at ``now``."""
         self.driver.tick(now)
-        if self.status_due.due(now):
+        # 100 Hz and 10 Hz against a 1 kHz tick: the due times are compared before the calls
+        if now + 1e-12 >= self.status_due.next and self.status_due.due(now):
             self.send(self.status(current, at_stop, current_limited), "DriverStatus")
             self.status_counter = next_counter(self.status_counter, 4)
-        if self.heartbeat_due.due(now):
+        if now + 1e-12 >= self.heartbeat_due.next and self.heartbeat_due.due(now):
             d = self.driver
             state = NodeState.FAULT if d.fault_latched else NodeState.ACTIVE if d.enabled else NodeState.IDLE
             self.send(Heartbeat("driver", state, self.hb_counter), "HeartbeatDriver")

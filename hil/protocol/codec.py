@@ -216,8 +216,10 @@ class _MessageCodec:
                     f"    if not (isinstance(v{n}, (int, float)) and {lo} <= v{n} <= {hi}):",
                     f"        raise ProtocolError({self.name + '.' + f.name + ': '!r} + repr(v{n})"
                     f" + {f' is outside [{f.minimum:g}, {f.maximum:g}]'!r}, 'bad_value')"]
-            raw = f"int(v{n})" if f.integer else f"round((v{n} - {f.offset!r}) / {f.scale!r})"
-            parts.append(f"(({raw} & {f.mask:#x}) << {f.start})")
+            # an offset of 0 and a start of 0 are left out (x - 0.0 is x, for -0.0 too; << 0 is nothing)
+            shifted = f"v{n} - {f.offset!r}" if f.offset != 0 else f"v{n}"
+            raw = f"int(v{n})" if f.integer else f"round(({shifted}) / {f.scale!r})"
+            parts.append(f"(({raw} & {f.mask:#x}) << {f.start})" if f.start else f"({raw} & {f.mask:#x})")
         enc.append(f"    word = {' | '.join(parts) or '0'}")
         if self.crc is not None:
             enc += self._crc_lines("word", "c")
@@ -235,15 +237,16 @@ class _MessageCodec:
                     f"        raise ProtocolError({f'{self.name} (0x{self.frame_id:03X}): CRC mismatch'!r}, 'bad_crc')"]
         args: list[str] = []
         for n, (attr, f) in enumerate(self.layout):
-            dec.append(f"    r{n} = (word >> {f.start}) & {f.mask:#x}")
+            dec.append(f"    r{n} = (word >> {f.start}) & {f.mask:#x}" if f.start else f"    r{n} = word & {f.mask:#x}")
             if f.signed:
                 dec += [f"    if r{n} >> {f.length - 1}:", f"        r{n} -= {1 << f.length:#x}"]
             if attr in self.bool_fields:
                 args.append(f"bool(r{n})")
             elif f.integer:
                 args.append(f"r{n}")
-            else:
-                args.append(f"r{n} * {f.scale!r} + {f.offset!r}")
+            else:  # + 0.0 changes r * scale only where that is -0.0: never for an integer times a positive scale
+                args.append(f"r{n} * {f.scale!r}" if f.offset == 0 and f.scale > 0 else
+                            f"r{n} * {f.scale!r} + {f.offset!r}")
         for index, value in self.fixed_args:
             args.insert(index, repr(value))
         dec.append(f"    return record({', '.join(args)})")
