@@ -122,19 +122,6 @@ def _crc_table() -> list[int]:
 _CRC_TABLE = _crc_table()
 
 
-def _crc_pair_table() -> list[int]:
-    """Two payload bytes a lookup: entry ``(b1 << 8) | x`` is the register after feeding byte x ^ r, then b1.
-
-    A little-endian payload word's 16-bit chunk k is ``(d[2k+1] << 8) | d[2k]``; xor-ing the register r into
-    its low byte gives the index, so the CRC walks the word a chunk at a time (no bytes object, half the
-    lookups).
-    """
-    t = _CRC_TABLE
-    return [t[t[j & 0xFF] ^ (j >> 8)] for j in range(1 << 16)]
-
-
-_CRC_PAIRS = _crc_pair_table()
-
 
 @dataclass(frozen=True, slots=True)
 class _Field:
@@ -205,8 +192,7 @@ class _MessageCodec:
         """Python source of this message's ``encode(rec) -> bytes`` and ``decode(data) -> record``.
 
         Generated from the layout: every start bit, mask, scale, offset and limit is a literal, the CRC
-        is the table walk unrolled over the payload, two bytes a lookup. Nothing in it is written by hand per
-        message.
+        is a table walk over the payload bytes, inline. Nothing in it is written by hand per message.
         """
         enc = ["def encode(rec):"]
         parts = []
@@ -254,22 +240,16 @@ class _MessageCodec:
 
     def _crc_lines(self, word: str, out: str) -> list[str]:
         """Source lines that set ``out`` to :meth:`crc_of` of the payload ``word``: the register starts after
-        the ID bytes, takes the payload two bytes a lookup (:data:`_CRC_PAIRS`), an odd last byte alone."""
+        the ID bytes and walks the payload's bytes in a loop (measured here: faster than the walk unrolled
+        into indexed lookups, and than a 64 K-entry table taking two bytes a lookup)."""
         assert self.crc is not None
-        lines = [f"    w = {word} & {self.crc_clear & ((1 << 8 * self.length) - 1):#x}", f"    r = {self.crc_register}"]
-        for k in range(self.length // 2):
-            chunk = "w" if k == 0 else f"(w >> {16 * k})"
-            if 2 * k + 2 < self.length:
-                chunk += " & 0xffff"
-            lines.append(f"    r = pairs[({chunk}) ^ r]")
-        if self.length % 2:
-            lines.append(f"    r = table[r ^ (w >> {8 * (self.length - 1)})]")
-        lines.append(f"    {out} = r ^ 0xFF")
-        return lines
+        clear = self.crc_clear & ((1 << 8 * self.length) - 1)
+        return [f"    r = {self.crc_register}",
+                f"    for b in ({word} & {clear:#x}).to_bytes({self.length}, 'little'):",
+                "        r = table[r ^ b]", f"    {out} = r ^ 0xFF"]
 
     def _compile(self) -> tuple[Callable[[Record], bytes], Callable[[bytes | bytearray], Record]]:
-        namespace: dict[str, object] = {"ProtocolError": ProtocolError, "record": self.record, "table": _CRC_TABLE,
-                                        "pairs": _CRC_PAIRS}
+        namespace: dict[str, object] = {"ProtocolError": ProtocolError, "record": self.record, "table": _CRC_TABLE}
         exec(compile(self.source(), f"<codec {self.name}>", "exec"), namespace)
         return namespace["encode"], namespace["decode"]  # type: ignore[return-value]
 
