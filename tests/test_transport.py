@@ -6,6 +6,8 @@ from __future__ import annotations
 import uuid
 
 import can
+from hypothesis import given
+from hypothesis import strategies as st
 import pytest
 
 from firmware_sim.rig import Rig, run_realtime
@@ -96,3 +98,14 @@ def test_the_rig_loop_waits_instead_of_spinning_on_a_bus_that_fails_at_once():
     clock = RealClock()
     run_realtime(rig, clock, until=clock.now() + 0.2)
     assert 0 < io.stats["rx_fault"] < 1000  # waits of at most 2.5 ms: ~80; a spin would be ~10^5
+
+
+@given(arb=st.integers(0, 0x7FF), data=st.binary(max_size=8))
+def test_a_sent_data_frame_has_every_attribute_python_cans_constructor_gives_it(arb, data):
+    """FrameIO builds its frames without python-can's keyword constructor: every slot is what that gives."""
+    from hil.transport.frame_io import _WireMessage
+
+    fast, ref = _WireMessage.data_frame(arb, data), can.Message(arbitration_id=arb, data=data, is_extended_id=False)
+    for name in can.Message.__slots__:
+        if name != "__weakref__":
+            assert getattr(fast, name) == getattr(ref, name) and type(getattr(fast, name)) is type(getattr(ref, name))

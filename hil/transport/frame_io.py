@@ -62,6 +62,24 @@ class _WireMessage(can.Message):
     def __deepcopy__(self, memo: dict) -> can.Message:
         return copy_message(self)
 
+    @classmethod
+    def data_frame(cls, arbitration_id: int, data: bytes) -> _WireMessage:
+        """``cls(arbitration_id=..., data=..., is_extended_id=False)``: the same attributes, set directly
+        (python-can's constructor takes keywords and checks types; this runs for every frame sent)."""
+        msg = _new_message(cls)
+        msg.timestamp = 0.0
+        msg.arbitration_id = arbitration_id
+        msg.is_extended_id = msg.is_remote_frame = msg.is_error_frame = msg.is_fd = False
+        msg.bitrate_switch = msg.error_state_indicator = False
+        msg.is_rx = True
+        msg.channel = None
+        msg.data = bytearray(data)
+        msg.dlc = len(msg.data)
+        return msg
+
+
+_new_message = object.__new__
+
 
 class FrameIO:
     """Frames in and out of one python-can bus, with counters; never raises from send/recv.
@@ -113,7 +131,7 @@ class FrameIO:
 
     def send(self, arbitration_id: int, data: bytes) -> bool:
         """Send one classic 11-bit data frame; False (and counted) when the backend refuses it."""
-        msg = _WireMessage(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        msg = _WireMessage.data_frame(arbitration_id, data)
         try:  # _transmit written out: this is the hot path of every cycle
             self.bus.send(msg, timeout=0.001)
         except (can.CanError, OSError, ValueError) as err:
