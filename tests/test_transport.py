@@ -6,9 +6,9 @@ from __future__ import annotations
 import uuid
 
 import can
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-import pytest
 
 from firmware_sim.rig import Rig, run_realtime
 from hil import params
