@@ -149,7 +149,7 @@ class StateEstimator:
         """NIS the measurement (theta, x) would have against the present prediction and its covariance."""
         x_hat = self.state
         y0, y1 = theta - x_hat[0], x - x_hat[2]
-        if self.steady:
+        if self.steady_allowed and self._full_left <= 0:  # steady (the property, written out: every cycle)
             S_inv = self._S_inv
         else:
             H = self.kf.H
@@ -158,7 +158,7 @@ class StateEstimator:
 
     def innovation_sigma(self) -> tuple[float, float]:
         """Standard deviations [rad, m] of the theta and x innovations (steady S, or from the present P)."""
-        if self.steady:
+        if self.steady_allowed and self._full_left <= 0:  # steady, as above
             return self._S_sigma
         H = self.kf.H
         S = H @ self.kf.P @ H.T + self.kf.R
