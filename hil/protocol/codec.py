@@ -122,6 +122,7 @@ def _crc_table() -> list[int]:
 _CRC_TABLE = _crc_table()
 
 
+
 @dataclass(frozen=True, slots=True)
 class _Field:
     """One signal's place in the payload, compiled from the DBC (little-endian integer signals)."""
@@ -191,7 +192,7 @@ class _MessageCodec:
         """Python source of this message's ``encode(rec) -> bytes`` and ``decode(data) -> record``.
 
         Generated from the layout: every start bit, mask, scale, offset and limit is a literal, the CRC
-        is the table walk unrolled over the payload bytes. Nothing in it is written by hand per message.
+        is a table walk over the payload bytes, inline. Nothing in it is written by hand per message.
         """
         enc = ["def encode(rec):"]
         parts = []
@@ -201,11 +202,14 @@ class _MessageCodec:
                     f"    if not (isinstance(v{n}, (int, float)) and {lo} <= v{n} <= {hi}):",
                     f"        raise ProtocolError({self.name + '.' + f.name + ': '!r} + repr(v{n})"
                     f" + {f' is outside [{f.minimum:g}, {f.maximum:g}]'!r}, 'bad_value')"]
-            raw = f"int(v{n})" if f.integer else f"round((v{n} - {f.offset!r}) / {f.scale!r})"
-            parts.append(f"(({raw} & {f.mask:#x}) << {f.start})")
+            # an offset of 0 and a start of 0 are left out (x - 0.0 is x, for -0.0 too; << 0 is nothing)
+            shifted = f"v{n} - {f.offset!r}" if f.offset != 0 else f"v{n}"
+            raw = f"int(v{n})" if f.integer else f"round(({shifted}) / {f.scale!r})"
+            parts.append(f"(({raw} & {f.mask:#x}) << {f.start})" if f.start else f"({raw} & {f.mask:#x})")
         enc.append(f"    word = {' | '.join(parts) or '0'}")
         if self.crc is not None:
-            enc.append(f"    word |= crc(word) << {self.crc.start}")
+            enc += self._crc_lines("word", "c")
+            enc.append(f"    word |= c << {self.crc.start}")
         enc.append(f"    return word.to_bytes({self.length}, 'little')")
 
         dec = ["def decode(data):",
@@ -214,30 +218,35 @@ class _MessageCodec:
                f" + {f', expected {self.length}'!r}, 'bad_length')",
                "    word = int.from_bytes(data, 'little')"]
         if self.crc is not None:
-            dec += [f"    if (word >> {self.crc.start}) & {self.crc.mask:#x} != crc(word):",
+            dec += self._crc_lines("word", "c")
+            dec += [f"    if (word >> {self.crc.start}) & {self.crc.mask:#x} != c:",
                     f"        raise ProtocolError({f'{self.name} (0x{self.frame_id:03X}): CRC mismatch'!r}, 'bad_crc')"]
         args: list[str] = []
         for n, (attr, f) in enumerate(self.layout):
-            dec.append(f"    r{n} = (word >> {f.start}) & {f.mask:#x}")
+            dec.append(f"    r{n} = (word >> {f.start}) & {f.mask:#x}" if f.start else f"    r{n} = word & {f.mask:#x}")
             if f.signed:
                 dec += [f"    if r{n} >> {f.length - 1}:", f"        r{n} -= {1 << f.length:#x}"]
             if attr in self.bool_fields:
                 args.append(f"bool(r{n})")
             elif f.integer:
                 args.append(f"r{n}")
-            else:
-                args.append(f"r{n} * {f.scale!r} + {f.offset!r}")
+            else:  # + 0.0 changes r * scale only where that is -0.0: never for an integer times a positive scale
+                args.append(f"r{n} * {f.scale!r}" if f.offset == 0 and f.scale > 0 else
+                            f"r{n} * {f.scale!r} + {f.offset!r}")
         for index, value in self.fixed_args:
             args.insert(index, repr(value))
         dec.append(f"    return record({', '.join(args)})")
+        return "\n".join(enc + dec) + "\n"
 
-        crc = []
-        if self.crc is not None:
-            crc = ["def crc(word):", f"    d = (word & {self.crc_clear & ((1 << 8 * self.length) - 1):#x})"
-                   f".to_bytes({self.length}, 'little')", f"    r = {self.crc_register}"]
-            crc += [f"    r = table[r ^ d[{k}]]" for k in range(self.length)]
-            crc.append("    return r ^ 0xFF")
-        return "\n".join(crc + enc + dec) + "\n"
+    def _crc_lines(self, word: str, out: str) -> list[str]:
+        """Source lines that set ``out`` to :meth:`crc_of` of the payload ``word``: the register starts after
+        the ID bytes and walks the payload's bytes in a loop (measured here: faster than the walk unrolled
+        into indexed lookups, and than a 64 K-entry table taking two bytes a lookup)."""
+        assert self.crc is not None
+        clear = self.crc_clear & ((1 << 8 * self.length) - 1)
+        return [f"    r = {self.crc_register}",
+                f"    for b in ({word} & {clear:#x}).to_bytes({self.length}, 'little'):",
+                "        r = table[r ^ b]", f"    {out} = r ^ 0xFF"]
 
     def _compile(self) -> tuple[Callable[[Record], bytes], Callable[[bytes | bytearray], Record]]:
         namespace: dict[str, object] = {"ProtocolError": ProtocolError, "record": self.record, "table": _CRC_TABLE}
@@ -307,6 +316,12 @@ class Codec:
         mc = self._by_type.get(type(rec)) or self._codec_for(rec)  # a heartbeat's message depends on its node
         return mc.frame_id, mc.encode(rec)
 
+    def encoder(self, record_type: type) -> tuple[int, Callable[[Record], bytes]]:
+        """(arbitration ID, ``encode(record) -> payload``) of a record type with one message (not Heartbeat),
+        looked up once for a sender's hot path; ``encode`` raises as :meth:`encode` does."""
+        mc = self._by_type[record_type]
+        return mc.frame_id, mc.encode
+
     def crc_bits(self, arbitration_id: int) -> range:
         """The payload bit positions (little-endian bit numbering) of a message's CRC field; empty without one."""
         crc = self._by_id[arbitration_id].crc
@@ -328,14 +343,22 @@ class Codec:
         ``is_error_frame``, ``is_remote_frame``, ``is_extended_id``). Drop reasons: ``error_frame``,
         ``remote``, ``extended`` and :meth:`decode`'s.
         """
-        if getattr(frame, "is_error_frame", False):
+        try:  # a python-can Message has all three: read them straight, the getattr defaults are for others
+            error, remote, extended = frame.is_error_frame, frame.is_remote_frame, frame.is_extended_id  # type: ignore[attr-defined]
+        except AttributeError:
+            error, remote, extended = (getattr(frame, a, False) for a in ("is_error_frame", "is_remote_frame",
+                                                                           "is_extended_id"))
+        if error:
             return None, "error_frame"
-        if getattr(frame, "is_remote_frame", False):
+        if remote:
             return None, "remote"
-        if getattr(frame, "is_extended_id", False):
+        if extended:
             return None, "extended"
+        mc = self._by_id.get(frame.arbitration_id)  # type: ignore[attr-defined]
         try:
-            return self.decode(frame.arbitration_id, frame.data), "ok"
+            if mc is not None and mc.record is not Heartbeat:  # decode's common case, without the call
+                return mc.decode(frame.data), "ok"  # type: ignore[attr-defined]
+            return self.decode(frame.arbitration_id, frame.data), "ok"  # type: ignore[attr-defined]
         except ProtocolError as err:
             return None, err.reason
 

@@ -16,6 +16,8 @@ from collections.abc import Callable, Iterable
 
 import can
 
+from hil.transport.inproc import InProcessBus
+
 # linux/can/error.h: error classes in the error frame's ID, controller status in data[1]
 _ERR_CLASSES = ((0x001, "TX timeout"), (0x002, "lost arbitration"), (0x004, "controller problem"),
                 (0x008, "protocol violation"), (0x010, "transceiver"), (0x020, "no ACK"),
@@ -60,6 +62,24 @@ class _WireMessage(can.Message):
     def __deepcopy__(self, memo: dict) -> can.Message:
         return copy_message(self)
 
+    @classmethod
+    def data_frame(cls, arbitration_id: int, data: bytes) -> _WireMessage:
+        """``cls(arbitration_id=..., data=..., is_extended_id=False)``: the same attributes, set directly
+        (python-can's constructor takes keywords and checks types; this runs for every frame sent)."""
+        msg = _new_message(cls)
+        msg.timestamp = 0.0
+        msg.arbitration_id = arbitration_id
+        msg.is_extended_id = msg.is_remote_frame = msg.is_error_frame = msg.is_fd = False
+        msg.bitrate_switch = msg.error_state_indicator = False
+        msg.is_rx = True
+        msg.channel = None
+        msg.data = bytearray(data)
+        msg.dlc = len(msg.data)
+        return msg
+
+
+_new_message = object.__new__
+
 
 class FrameIO:
     """Frames in and out of one python-can bus, with counters; never raises from send/recv.
@@ -85,6 +105,8 @@ class FrameIO:
         self.accept_ids = None if accept_ids is None else frozenset(accept_ids)
         self._sent_recently: deque[tuple[int, bytes]] = deque(maxlen=16)
         self._sent_ids: set[int] = set()  # only frames on these IDs can be our own echoes
+        # hil-inproc hands a bus its own frames only with receive_own_messages: no echo to watch for
+        self._echoes = not isinstance(bus, InProcessBus) or bus.receive_own_messages
         self.stats: Counter[str] = Counter()
         self.last_error: str | None = None
         self.last_tx_error: str | None = None
@@ -109,7 +131,7 @@ class FrameIO:
 
     def send(self, arbitration_id: int, data: bytes) -> bool:
         """Send one classic 11-bit data frame; False (and counted) when the backend refuses it."""
-        msg = _WireMessage(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        msg = _WireMessage.data_frame(arbitration_id, data)
         try:  # _transmit written out: this is the hot path of every cycle
             self.bus.send(msg, timeout=0.001)
         except (can.CanError, OSError, ValueError) as err:
@@ -117,8 +139,9 @@ class FrameIO:
             self.last_error = self.last_tx_error = f"send 0x{arbitration_id:03X}: {err}"
             return False
         self.stats["tx"] += 1
-        self._sent_recently.append((arbitration_id, bytes(data)))
-        self._sent_ids.add(arbitration_id)
+        if self._echoes:
+            self._sent_recently.append((arbitration_id, bytes(data)))
+            self._sent_ids.add(arbitration_id)
         if self.listener is not None:  # a copy: the bus may have handed msg itself to a receiver (hil-inproc)
             seen = copy_message(msg)
             seen.timestamp = self._time_source() if self._time_source is not None else msg.timestamp
