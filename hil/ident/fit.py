@@ -33,11 +33,13 @@ from hil.ident.record import Record, RecordError
 from hil.params import RigParams
 
 CART = ("M_total", "force_per_volt", "b_total", "coulomb", "stiction_excess")
+MOTOR = ("R", "emf_per_speed")  # from the driver's current: armature resistance, Ke Kg / r
 # the cart's coordinates in the fit: the scale (force per volt) and the ratios the motion fixes by itself
 CART_FIT = ("force_per_volt", "M_total/fpv", "b_total/fpv", "coulomb/fpv", "stiction_excess/fpv")
 PEND = ("L_eq", "pivot_damping", "pivot_coulomb")
 UNITS = {"M_total": "kg", "force_per_volt": "N/V", "b_total": "N s/m", "coulomb": "N", "stiction_excess": "N",
-         "L_eq": "m", "pivot_damping": "N m s/rad", "pivot_coulomb": "N m"}
+         "L_eq": "m", "pivot_damping": "N m s/rad", "pivot_coulomb": "N m", "R": "ohm",
+         "emf_per_speed": "V s/m"}
 WINDOW_S = 1.0
 PRE_S = 0.02  # the first guess of a window's initial state: a cubic through the samples within 20 ms of it
 DECAY_MIN_S = 3.0
@@ -49,6 +51,10 @@ ROBUST_SCALE = 20.0  # quanta: residuals beyond it count linearly, not squared (
 VERBOSE = 0
 MODEL_STEP_S = 1e-3  # RK4 step of the model (the rig simulator takes 0.25 ms; stick/slip is decided per step)
 MAX_FIT_WINDOWS = 10  # cart windows fitted, spread evenly over the record (the fit's cost is their simulation)
+SPEED_WINDOW = 21  # samples of the Savitzky-Golay cubic that gives the cart's speed at a status instant
+CURRENT_MIN_SAMPLES = 200  # status samples with the cart moving: fewer, and the scale is START's
+CURRENT_MIN_SPEED = 0.02  # m/s: a status sample counts for the back-EMF when the cart moves at least this fast
+MAX_LAG = 200  # residual autocorrelation summed up to this lag (samples) for the intervals' inflation
 
 
 @dataclass
@@ -82,6 +88,8 @@ class Fit:
     evaluations: int = 0
     ratios: dict[str, float] = field(default_factory=dict)  # the cart's figures per force-per-volt
     ratios_std: dict[str, float] = field(default_factory=dict)
+    motor: dict[str, float] = field(default_factory=dict)  # the current's regression (motor_from_current)
+    inflation: dict[str, float] = field(default_factory=dict)  # the intervals' factor for correlated residuals
 
 
 def calibrated(rec: Record, p: RigParams) -> tuple[np.ndarray, np.ndarray]:
@@ -187,6 +195,9 @@ def to_params(start: RigParams, v: dict[str, float]) -> RigParams:
     cp, d = start.cartpole, start.drive
     v = {k: float(val) for k, val in v.items()}  # plain floats: the plant's arithmetic is scalar Python
     out_cp, out_d = cp, d
+    if "R" in v:  # the current fixed the resistance (and the back-EMF: Ke Kg / r = emf_per_speed)
+        d = replace(d, R=v["R"], Ke=v["emf_per_speed"] * d.pulley_radius / d.gear_ratio,
+                    Kt=v["emf_per_speed"] * d.pulley_radius / d.gear_ratio * d.Kt / d.Ke)
     if "force_per_volt" in v:
         kt = v["force_per_volt"] * d.R * d.pulley_radius / d.gear_ratio
         ke = kt * d.Ke / d.Kt
@@ -212,7 +223,7 @@ def combinations(p: RigParams) -> dict[str, float]:
             "b_total": cp.b + d.back_emf_damping, "coulomb": cp.coulomb,
             "stiction_excess": max(0.0, cp.breakaway - cp.coulomb),
             "L_eq": (cp.J + cp.m * cp.l**2) / (cp.m * cp.l), "pivot_damping": cp.pivot_damping,
-            "pivot_coulomb": cp.pivot_coulomb}
+            "pivot_coulomb": cp.pivot_coulomb, "R": d.R, "emf_per_speed": d.Ke * d.gear_ratio / d.pulley_radius}
 
 
 def simulate(p: RigParams, w: Window, y0: tuple[float, float, float, float] | None = None) -> tuple[
@@ -293,6 +304,86 @@ def cart_ratios(rec: Record, start: RigParams) -> dict[str, float]:
             "coulomb/fpv": max(float(coef[2]), 0.0), "stiction_excess/fpv": 0.0}
 
 
+def motor_from_current(rec: Record, start: RigParams) -> dict[str, float] | None:
+    """The armature resistance R [ohm] and the back-EMF per cart speed k = Ke Kg / r [V s/m] from the driver's
+    current: the armature obeys L di/dt = V - R i - k x_dot, and with L/R ~ 70 us against a 10 ms status
+    period the current at each status instant is (V - k x_dot) / R. Linear least squares of i on the status
+    frame's applied voltage and the cart's speed there (a cubic through the counts around it), twice: the
+    second time without the samples beyond 4 robust sigma (speed estimates across a voltage step).
+
+    The force per volt is then Kt Kg / (r R) = (Kt/Ke) k / R: the motor's torque and back-EMF constants are
+    one constant in SI units (START's Kt/Ke is kept). This is the cart's absolute scale, which the motion
+    alone does not fix (all forces and masses scaled together move the cart alike). None when the record
+    has no current or the cart hardly moved while it was sampled.
+    """
+    from scipy.signal import savgol_filter
+
+    if rec.status_voltage is None or rec.t_status.size == 0:
+        return None
+    x, _ = calibrated(rec, start)
+    t = rec.t_sample
+    dt = float(np.median(np.diff(t)))
+    v = np.interp(rec.t_status, t, savgol_filter(x, SPEED_WINDOW, 3, deriv=1, delta=dt))
+    inside = (rec.t_status > t[0] + 0.05) & (rec.t_status < t[-1] - 0.05) & ~rec.status_limited
+    # a voltage change inside the speed's window puts a kink in x that the cubic smooths over: the speed
+    # estimate there is biased (by 1-2 % of k in a record of steps); only steady stretches count
+    app = rec.applied()
+    t_change = rec.t_cmd[1:][np.diff(app) != 0]
+    h = (SPEED_WINDOW // 2 + 3) * dt
+    inside &= np.searchsorted(t_change, rec.t_status - h, "right") == np.searchsorted(t_change, rec.t_status + h)
+    use = inside & (np.abs(v) > CURRENT_MIN_SPEED)
+    if use.sum() < CURRENT_MIN_SAMPLES:
+        return None
+    use = inside
+    A = np.column_stack([rec.status_voltage, -v])
+    keep = use.copy()
+    for _ in range(2):
+        coef, *_ = np.linalg.lstsq(A[keep], rec.current[keep], rcond=None)
+        r = rec.current - A @ coef
+        mad = float(np.median(np.abs(r[keep]))) * 1.4826
+        keep = use & (np.abs(r) <= 4 * max(mad, 1e-3))
+    res = r[keep]
+    # neighbouring status samples share their speed estimate's errors: widen by the residuals' correlation
+    cov = np.linalg.inv(A[keep].T @ A[keep]) * float(res @ res) / max(1, int(keep.sum()) - 2) * \
+        _inflation(res, [res.size]) ** 2
+    g, k_over_r = float(coef[0]), float(coef[1])
+    sg, sk = math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1])
+    ratio = start.drive.Kt / start.drive.Ke
+    fpv = ratio * k_over_r
+    # k = (k/R) / (1/R); force per volt = ratio (k/R): its error is k/R's
+    return {"R": 1.0 / g, "R_std": sg / g**2, "emf_per_speed": k_over_r / g,
+            "emf_per_speed_std": abs(k_over_r / g) * math.hypot(sk / k_over_r, sg / g),
+            "force_per_volt": fpv, "force_per_volt_std": ratio * sk, "samples": int(keep.sum()),
+            "current_rms_a": float(np.sqrt(np.mean(res**2)))}
+
+
+def _inflation(res: np.ndarray, segments: Sequence[int]) -> float:
+    """How much correlated residuals widen the intervals: sqrt(1 + 2 sum rho_k), the residuals' integrated
+    autocorrelation over each window (``segments``: residuals per window, in order), summed until rho first
+    drops below 0 or MAX_LAG. White residuals give 1."""
+    num = den = 0.0
+    acc = np.zeros(MAX_LAG + 1)
+    a = 0
+    for n in segments:
+        r = res[a:a + n] - np.mean(res[a:a + n]) if n else res[a:a]
+        a += n
+        if n < 3:
+            continue
+        den += float(r @ r)
+        for k in range(1, min(MAX_LAG, n - 1) + 1):
+            acc[k] += float(r[:-k] @ r[k:])
+    if den <= 0:
+        return 1.0
+    tau = 1.0
+    for k in range(1, MAX_LAG + 1):
+        rho = acc[k] / den
+        if rho <= 0:
+            break
+        tau += 2 * rho
+    num = tau
+    return math.sqrt(num)
+
+
 def _grouped_jacobian(fun: Any, groups: list[np.ndarray], steps: np.ndarray, hi: np.ndarray,
                       owners: dict[int, np.ndarray]) -> Any:
     """A forward-difference Jacobian of ``fun`` that perturbs each group of unknowns in one evaluation
@@ -369,15 +460,25 @@ def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
     else:
         fit.notes.append("no free decay in the record: L_eq and the pivot friction are START's")
 
-    # stage 2: the cart, from the regression's ratios and START's scale
+    # stage 2: the cart's scale from the driver's current (else START's, and fitted), then the cart
     ratios = cart_ratios(rec, start)
     fit.ratios = dict(ratios)
+    motor = motor_from_current(rec, start)
+    if motor is not None:
+        fit.motor = motor
+        fit.values.update({"R": motor["R"], "emf_per_speed": motor["emf_per_speed"]})
+        fit.std.update({"R": motor["R_std"], "emf_per_speed": motor["emf_per_speed_std"]})
+    else:
+        fit.notes.append("no driver current with the cart moving: the cart's absolute scale rests on the "
+                         "pendulum's reaction with START's m l (weakly determined)")
+    fpv_known = motor["force_per_volt"] if motor is not None else None
+    n0 = 4 if fpv_known is not None else 5  # the cart's global unknowns: the ratios (and the scale)
     m_min = start.cartpole.m + start.drive.reflected_mass + 0.01
 
     def cart_values(vec: np.ndarray) -> dict[str, float]:
-        fpv = float(vec[0])
-        return {"force_per_volt": fpv, "M_total": max(m_min, vec[1] * fpv), "b_total": vec[2] * fpv,
-                "coulomb": vec[3] * fpv, "stiction_excess": vec[4] * fpv}
+        fpv, r = (fpv_known, vec[:4]) if fpv_known is not None else (float(vec[0]), vec[1:5])
+        return {"force_per_volt": fpv, "M_total": max(m_min, r[0] * fpv), "b_total": r[1] * fpv,
+                "coulomb": r[2] * fpv, "stiction_excess": r[3] * fpv}
 
     nw = len(cart_ws)
 
@@ -387,41 +488,46 @@ def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
         for k, w in enumerate(cart_ws):  # each window's cart and swing speed at its start are unknowns too
             th0, w0, x0_, v0 = w.y0
             # a window that starts at rest (a constant count) stays so: its speeds are known to be 0
-            dv, dw = (0.0, 0.0) if w.at_rest else (vec[5 + k], vec[5 + nw + k])
+            dv, dw = (0.0, 0.0) if w.at_rest else (vec[n0 + k], vec[n0 + nw + k])
             x, _ = simulate(p, w, (th0, w0 + dw, x0_, v0 + dv))
             out.append(((x - w.x) / sx)[w.fit_mask])
         return np.concatenate(out)
 
+    first = slice(5 - n0, 5)  # the scale's entry drops out when the current fixes it
     x0 = np.concatenate([[guess["force_per_volt"], ratios["M_total/fpv"], ratios["b_total/fpv"],
-                          ratios["coulomb/fpv"], max(ratios["stiction_excess/fpv"], 0.02)], np.zeros(2 * nw)])
-    lo = np.concatenate([[1e-3, 1e-3, 0.0, 0.0, 0.0], np.full(nw, -0.3), np.full(nw, -2.0)])
-    hi = np.concatenate([[1e3, 1e3, 1e3, 10.0, 10.0], np.full(nw, 0.3), np.full(nw, 2.0)])
-    scale = np.concatenate([[0.5, 0.1, 1.0, 0.1, 0.1], np.full(nw, 0.005), np.full(nw, 0.05)])
-    steps = np.concatenate([[1e-4, 1e-4, 1e-4, 1e-3, 5e-3], np.full(2 * nw, 1e-4)])
+                          ratios["coulomb/fpv"], max(ratios["stiction_excess/fpv"], 0.02)][first], np.zeros(2 * nw)])
+    lo = np.concatenate([[1e-3, 1e-3, 0.0, 0.0, 0.0][first], np.full(nw, -0.3), np.full(nw, -2.0)])
+    hi = np.concatenate([[1e3, 1e3, 1e3, 10.0, 10.0][first], np.full(nw, 0.3), np.full(nw, 2.0)])
+    scale = np.concatenate([[0.5, 0.1, 1.0, 0.1, 0.1][first], np.full(nw, 0.005), np.full(nw, 0.05)])
+    steps = np.concatenate([[1e-4, 1e-4, 1e-4, 1e-3, 5e-3][first], np.full(2 * nw, 1e-4)])
     owners: dict[int, np.ndarray] = {}
     r0 = 0
-    total = sum(int(w.fit_mask.sum()) for w in cart_ws)
-    for k, w in enumerate(cart_ws):
-        n = int(w.fit_mask.sum())
+    sizes = [int(w.fit_mask.sum()) for w in cart_ws]
+    total = sum(sizes)
+    for k, n in enumerate(sizes):
         own = np.zeros(total, bool)
         own[r0:r0 + n] = True
-        owners[5 + k] = owners[5 + nw + k] = own
+        owners[n0 + k] = owners[n0 + nw + k] = own
         r0 += n
-    groups = [np.array([i]) for i in range(5)] + [np.arange(5, 5 + nw), np.arange(5 + nw, 5 + 2 * nw)]
+    groups = [np.array([i]) for i in range(n0)] + [np.arange(n0, n0 + nw), np.arange(n0 + nw, n0 + 2 * nw)]
     res = _solve(cart_res, x0, lo, hi, scale, steps=steps, groups=groups, owners=owners)
     nfev += res.nfev + res.njev * len(groups)
     fit.values.update(cart_values(res.x))
     for k, w in enumerate(cart_ws):
-        w.y0 = (w.y0[0], w.y0[1] + res.x[5 + nw + k], w.y0[2], w.y0[3] + res.x[5 + k])
-    std = _std(res, 5)
-    fit.ratios = {k: float(v) for k, v in zip(CART_FIT[1:], res.x[1:5])}
-    fit.ratios_std = {k: float(v) for k, v in zip(CART_FIT[1:], std[1:])}
-    rel = std[0] / res.x[0]  # the scale's relative error carries into every absolute figure
-    for k, r_name, r_std in zip(("M_total", "b_total", "coulomb", "stiction_excess"), CART_FIT[1:], std[1:]):
-        ratio = float(res.x[CART_FIT.index(r_name)])
-        fit.std[k] = abs(fit.values[k]) * math.hypot(rel, r_std / ratio if ratio else 0.0) if ratio else \
-            float(r_std * res.x[0])
-    fit.std["force_per_volt"] = float(std[0])
+        w.y0 = (w.y0[0], w.y0[1] + res.x[n0 + nw + k], w.y0[2], w.y0[3] + res.x[n0 + k])
+    infl = _inflation(res.fun, sizes)
+    fit.inflation["cart"] = infl
+    std = _std(res, n0) * infl
+    if fpv_known is not None:
+        fpv, fpv_std, r_vals, r_std = fpv_known, motor["force_per_volt_std"], res.x[:4], std[:4]
+    else:
+        fpv, fpv_std, r_vals, r_std = float(res.x[0]), float(std[0]), res.x[1:5], std[1:5]
+    fit.ratios = {k: float(v) for k, v in zip(CART_FIT[1:], r_vals)}
+    fit.ratios_std = {k: float(v) for k, v in zip(CART_FIT[1:], r_std)}
+    rel = fpv_std / fpv  # the scale's relative error carries into every absolute figure
+    for k, ratio, rs in zip(("M_total", "b_total", "coulomb", "stiction_excess"), r_vals, r_std):
+        fit.std[k] = abs(fit.values[k]) * math.hypot(rel, rs / ratio) if ratio else float(rs * fpv)
+    fit.std["force_per_volt"] = float(fpv_std)
     fit.residual_rms["cart_x_quanta"] = float(np.sqrt(np.mean(res.fun**2)))
 
     # stage 3: the pendulum, on the free decay (and the swing's initial state, 2 more unknowns)
@@ -444,7 +550,9 @@ def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
         res = _solve(pend_res, x0, lo, hi, scale, steps=np.full(5, 1e-4))
         nfev += res.nfev + res.njev * 5
         fit.values.update(dict(zip(pn, res.x[:3])))
-        fit.std.update(dict(zip(pn, _std(res, 5)[:3])))
+        infl = _inflation(res.fun, [res.fun.size])
+        fit.inflation["decay"] = infl
+        fit.std.update(dict(zip(pn, _std(res, 5)[:3] * infl)))
         fit.residual_rms["decay_theta_quanta"] = float(np.sqrt(np.mean(res.fun**2)))
         w.y0 = (w.y0[0] + res.x[3], w.y0[1] + res.x[4], w.y0[2], w.y0[3])
     fit.evaluations = nfev

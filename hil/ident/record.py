@@ -44,7 +44,8 @@ class Collector(can.Listener):
 @dataclass(frozen=True)
 class Record:
     """Encoder samples (t [s], counts), motor commands (t [s], voltage [V], enable) and driver status
-    (t [s], applied voltage [V], current [A]), each sorted by time."""
+    (t [s] on the encoder clock, current [A], applied voltage [V], whether the current limit acted),
+    each sorted by time."""
 
     t_sample: np.ndarray
     cart_count: np.ndarray
@@ -54,6 +55,8 @@ class Record:
     enable: np.ndarray
     t_status: np.ndarray
     current: np.ndarray
+    status_voltage: np.ndarray | None = None
+    status_limited: np.ndarray | None = None
 
     @property
     def duration(self) -> float:
@@ -70,7 +73,7 @@ def from_messages(messages: Iterable[can.Message], codec: Codec | None = None) -
     codec = codec or default_codec()
     samples: list[tuple[float, int, int, int]] = []
     cmds: list[tuple[float, float, bool, int]] = []
-    status: list[tuple[float, float]] = []
+    status: list[tuple[float, float, float, bool]] = []
     for msg in messages:
         rec, _ = codec.classify(msg)
         t = round(float(msg.timestamp), 6)
@@ -79,7 +82,7 @@ def from_messages(messages: Iterable[can.Message], codec: Codec | None = None) -
         elif isinstance(rec, MotorCommand):
             cmds.append((t, rec.voltage, rec.enable, rec.sample_ref))
         elif isinstance(rec, DriverStatus):
-            status.append((t, rec.current))
+            status.append((t, rec.current, rec.applied_voltage, rec.current_limited or rec.clamped))
     samples.sort(key=lambda s: s[0])
     cmds.sort(key=lambda c: c[0])
     period = codec.period("EncoderSample")
@@ -90,10 +93,13 @@ def from_messages(messages: Iterable[can.Message], codec: Codec | None = None) -
                  dtype=float).reshape(-1, 3)
     order = np.argsort(c[:, 0], kind="stable")
     c = c[order]
-    st = np.array(status, dtype=float).reshape(-1, 2)
+    status.sort(key=lambda r: r[0])
+    st = np.array(status, dtype=float).reshape(-1, 4)
+    # the status frames carry no SampleRef: their arrival stamps go onto the encoder clock by interpolation
+    t_st = np.round(np.interp(st[:, 0], t_s, tau), 6) if t_s.size > 1 else st[:, 0]
     return Record(t_sample=tau, cart_count=s[:, 1].astype(np.int64), pend_count=s[:, 2].astype(np.int64),
-                  t_cmd=c[:, 0], voltage=c[:, 1], enable=c[:, 2].astype(bool), t_status=st[:, 0],
-                  current=st[:, 1])
+                  t_cmd=c[:, 0], voltage=c[:, 1], enable=c[:, 2].astype(bool), t_status=t_st,
+                  current=st[:, 1], status_voltage=st[:, 2], status_limited=st[:, 3].astype(bool))
 
 
 def _sample_clock(samples: list[tuple[float, int, int, int]], period: float) -> tuple[np.ndarray, list[int],

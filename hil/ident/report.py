@@ -17,10 +17,12 @@ from hil.params import PRESETS, RigParams, read_toml
 NOT_SEPARATED = (
     "M and the rotor's reflected inertia: one moving mass (M_total = M + reflected + m); M = M_total - m - "
     "reflected by START's drive",
-    "Kt, Kg, r, R: force per volt and total damping only; Kt from the force per volt with START's R, Kg, r; "
-    "b = b_total - back-EMF damping by START's R and Ke/Kt",
-    "the cart's absolute scale (force per volt) rests on the pendulum's reaction with START's m l; the motion "
-    "alone fixes only M_total, b_total and the friction per force-per-volt (ratios_per_fpv)",
+    "Kt, Ke, Kg, r: the driver's current fixes R and Ke Kg / r (emf_per_speed), hence the force per volt with "
+    "START's Kt/Ke (1 in SI units); Kt, Ke with START's Kg, r; b = b_total - back-EMF damping. Without the "
+    "current: force per volt and total damping only, R from START",
+    "the cart's absolute scale: from the current (scale_from = current); the motion alone fixes only M_total, "
+    "b_total and the friction per force-per-volt (ratios_per_fpv), and without the current the scale rests "
+    "on the pendulum's reaction with START's m l (weak: a few percent)",
     "l and J: the swing fixes L_eq = (J + m l^2)/(m l); J = m l (L_eq - l) with START's m and l",
 )
 
@@ -51,7 +53,7 @@ def identified_keys(start: RigParams, result: RigParams) -> dict[str, dict[str, 
     cp, d = result.cartpole, result.drive
     return {"cartpole": {"M": cp.M, "b": cp.b, "J": cp.J, "coulomb": cp.coulomb, "stiction": cp.stiction,
                          "pivot_damping": cp.pivot_damping, "pivot_coulomb": cp.pivot_coulomb},
-            "drive": {"Kt": d.Kt, "Ke": d.Ke}}
+            "drive": {"Kt": d.Kt, "Ke": d.Ke, "R": d.R}}
 
 
 def toml_text(spec: str, start: RigParams, fit: Fit, *, source: str, overrides: list[str]) -> str:
@@ -101,6 +103,9 @@ def summary(fit: Fit, start: RigParams, validation: dict[str, Any], *, truth: Ri
         "residual_rms_quanta": fit.residual_rms,
         "validation": {k: v for k, v in validation.items() if not k.startswith("_")},
         "free_decay": fit.decay,
+        "scale_from": "current" if fit.motor else "pendulum",
+        "motor_from_current": fit.motor or None,
+        "ci_inflation": fit.inflation,
         "not_separable": list(NOT_SEPARATED),
         "notes": fit.notes,
         **extra,

@@ -39,7 +39,8 @@ def run_kind(name: str, columns: tuple[str, ...]) -> Callable[[RunFn], RunFn]:
 
 
 # kinds that live in other modules: imported where a run needs them (a Dask worker imports nothing first)
-KIND_MODULES = {"fault": "hil.suites.faults", "realism": "hil.suites.realism"}
+KIND_MODULES = {"fault": "hil.suites.faults", "realism": "hil.suites.realism",
+                "identify": "hil.suites.identify_recovery"}
 
 
 def kind_function(kind: str) -> RunFn:

@@ -61,7 +61,17 @@ def summarize(rows: Sequence[dict[str, Any]], axes: Sequence[str], binned_axes: 
     binned = {a: _binned(rows, a) for a in to_bin}
     worst = [{"run": r["run"], **{a: r.get(a) for a in axes}, "outcome": r.get("error") or r.get("outcome")}
              for r in rows if r.get("error") or r.get("balanced") is not True]
-    return {"all": _stats(rows), "by_axis": table, "binned": binned, "not_balanced": worst}
+    out = {"all": _stats(rows), "by_axis": table, "binned": binned, "not_balanced": worst}
+    for column, module in ROW_REPORTS.items():  # a kind whose rows carry figures of their own
+        if any(column in r for r in rows):
+            import importlib
+
+            out["kind_report"] = {"module": module, **importlib.import_module(module).summarize(list(rows))}
+    return out
+
+
+# a column that marks a kind's rows -> the module whose summarize(rows) and markdown(summary) report them
+ROW_REPORTS = {"within_tolerance": "hil.suites.identify_recovery"}
 
 
 def _distinct(rows: Sequence[dict[str, Any]], axis: str) -> int:
@@ -110,6 +120,11 @@ def markdown(summary: dict[str, Any]) -> str:
         out.append("")
     out.append(head.format(axis="all runs"))
     out.append(line("all", summary["all"]))
+    if "kind_report" in summary:
+        import importlib
+
+        kr = summary["kind_report"]
+        out.extend(["", importlib.import_module(kr["module"]).markdown(kr), ""])
     worst = summary.get("not_balanced", [])
     if worst:
         out.append(f"\nnot balanced ({len(worst)}; the first {min(len(worst), MAX_LISTED)}):")
