@@ -88,6 +88,37 @@ def test_the_identified_rig_is_the_hidden_one_within_the_stated_tolerances(onlin
     assert s["validation"]["theta_rms_rad"] < 0.02
 
 
+def test_the_driver_current_fixes_the_cart_scale_the_motion_leaves_open(online, files):
+    """Scaling every force and mass together moves the cart alike: the absolute scale comes from the
+    armature current, i = (V - (Ke Kg / r) x_dot) / R, and Kt = Ke (SI units)."""
+    _, s = online
+    true = params.load(str(files / "true.toml"))
+    d = true.drive
+    assert s["scale_from"] == "current"
+    m = s["motor_from_current"]
+    assert m["R"] == pytest.approx(d.R, rel=0.01)
+    assert m["emf_per_speed"] == pytest.approx(d.Ke * d.gear_ratio / d.pulley_radius, rel=0.01)
+    for key in ("M_total", "force_per_volt", "b_total"):  # the pendulum's reaction alone left them 5.5 % off
+        assert abs(s["recovery_error_pct"][key]) < 2.0, (key, s["recovery_error_pct"][key])
+    assert abs(s["recovery_error_pct"]["coulomb"]) < 5.0
+    p = params.load(str(files / "rig.toml"))
+    assert abs(p.drive.R / d.R - 1) < 0.01
+    assert p.cartpole.b == pytest.approx(true.cartpole.b, rel=0.1)
+
+
+def test_a_record_without_the_current_leaves_the_scale_to_the_pendulum(online, files):
+    from dataclasses import replace
+
+    from hil.ident.fit import motor_from_current
+
+    rec = read_traces([files / "ident.log"])
+    start = params.load(str(files / "start.toml"))
+    assert motor_from_current(rec, start) is not None
+    assert motor_from_current(replace(rec, status_voltage=None), start) is None
+    frozen = replace(rec, cart_count=rec.cart_count * 0 + rec.cart_count[0])  # a cart that never moved
+    assert motor_from_current(frozen, start) is None
+
+
 def test_the_output_file_is_a_parameter_file_with_confidence_intervals(online, files):
     text = (files / "rig.toml").read_text()
     assert text.count("+-") >= 8 and "not separable" in text
@@ -234,3 +265,51 @@ def test_the_experiments_run_against_a_rig_on_a_bus_in_real_time():
     assert s.experiments.reason == "complete", s.experiments.reason
     assert s.experiments.max_abs_x <= safety.x_max
     assert not rig.driver.enabled and rig.driver.output() == 0.0
+
+
+def test_the_identify_sweep_kind_gives_a_recovery_row_for_a_hidden_rig():
+    """One draw of tools/sweeps/identify-recovery.toml: identified through the frames, compared with the
+    truth, and the identified design balances the true rig as the true design does."""
+    from hil.suites.identify_recovery import markdown, summarize
+    from hil.sweep.execute import columns_of, run_one
+    from hil.sweep.spec import RunSpec
+
+    spec = RunSpec(index=0, kind="identify", theta0=0.2, duration=4.0,
+                   rig_set=("cartpole.M=1.3", "cartpole.m=0.12", "cartpole.l=0.28", "drive.R=3.2",
+                            "cartpole.coulomb=0.6"), options=(("measured", "cartpole.m,cartpole.l"),))
+    row = run_one(spec)
+    assert row["error"] is None and row["experiments_ended"] == "complete"
+    assert set(columns_of("identify", ())) - {"error", "wall_s"} <= set(row)
+    for key in ("M_total", "force_per_volt", "b_total", "L_eq", "R", "M", "J"):
+        assert abs(row[f"err_{key}_pct"]) < 3.0, (key, row[f"err_{key}_pct"])
+    assert abs(row["coulomb_err_n"]) < 0.05 and row["within_tolerance"] is True
+    assert row["rig_s"] <= 60.0 and row["fit_wall_s"] > 0
+    assert row["balanced_identified"] and row["balanced_true"] and abs(row["settle_ratio"] - 1) < 0.1
+    summary = summarize([row])
+    assert summary["params"]["M_total"]["within"] == 1 and summary["as_good_as_true"] == 1
+    assert "| M_total | 1/1" in markdown(summary)
+
+
+def test_an_identify_run_with_an_unknown_option_is_a_failed_row():
+    from hil.sweep.execute import run_one
+    from hil.sweep.spec import RunSpec
+
+    row = run_one(RunSpec(index=0, kind="identify", options=(("nope", 1.0),)))
+    assert "unknown option 'nope'" in row["error"]
+
+
+def test_the_intervals_widen_by_the_residuals_correlation():
+    """White residuals keep the Gauss-Newton interval; an AR(1) with rho = 0.8 widens it by
+    sqrt((1 + rho) / (1 - rho)) = 3, the integrated autocorrelation's square root."""
+    import numpy as np
+
+    from hil.ident.fit import _inflation
+
+    rng = np.random.default_rng(1)
+    assert 0.9 < _inflation(rng.normal(size=20000), [10000, 10000]) < 1.2
+    e = rng.normal(size=20000)
+    ar = np.empty_like(e)
+    ar[0] = e[0]
+    for i in range(1, e.size):
+        ar[i] = 0.8 * ar[i - 1] + e[i]
+    assert 2.6 < _inflation(ar, [e.size]) < 3.4

@@ -324,6 +324,7 @@ def motor_from_current(rec: Record, start: RigParams) -> dict[str, float] | None
     t = rec.t_sample
     dt = float(np.median(np.diff(t)))
     v = np.interp(rec.t_status, t, savgol_filter(x, SPEED_WINDOW, 3, deriv=1, delta=dt))
+    acc = np.interp(rec.t_status, t, savgol_filter(x, SPEED_WINDOW, 3, deriv=2, delta=dt))
     inside = (rec.t_status > t[0] + 0.05) & (rec.t_status < t[-1] - 0.05) & ~rec.status_limited
     # a voltage change inside the speed's window puts a kink in x that the cubic smooths over: the speed
     # estimate there is biased (by 1-2 % of k in a record of steps); only steady stretches count
@@ -337,9 +338,14 @@ def motor_from_current(rec: Record, start: RigParams) -> dict[str, float] | None
     use = inside
     A = np.column_stack([rec.status_voltage, -v])
     keep = use.copy()
-    for _ in range(2):
-        coef, *_ = np.linalg.lstsq(A[keep], rec.current[keep], rcond=None)
-        r = rec.current - A @ coef
+    current = rec.current
+    for _ in range(3):
+        coef, *_ = np.linalg.lstsq(A[keep], current[keep], rcond=None)
+        # the inductance: with V held, L di/dt = -L (k/R) x_dd, so the current runs ahead of the quasi-static
+        # (V - k x_dot)/R by (L/R)(k/R) x_dd; while the cart coasts x_dd ~ -(b/M) x_dot, which would pass for
+        # back-EMF (+0.06 % of k): START's L/R takes it out
+        current = rec.current - start.drive.L * coef[0] * coef[1] * acc
+        r = current - A @ coef
         mad = float(np.median(np.abs(r[keep]))) * 1.4826
         keep = use & (np.abs(r) <= 4 * max(mad, 1e-3))
     res = r[keep]
