@@ -230,7 +230,8 @@ def simulate(p: RigParams, w: Window, y0: tuple[float, float, float, float] | No
         np.ndarray, np.ndarray]:
     """(x [m], theta [rad]) the model ``p`` gives at the window's samples, from its initial state."""
     th0, w0, x0, v0 = (float(v) for v in (y0 or w.y0))
-    p = replace(p, drive=replace(p.drive, L=0.0))  # L/R ~ 70 us: the current follows the voltage within a step
+    # the armature's L stays: the plant integrates the current exactly over any step (ETDRK4), and dropping it
+    # (a 69 us lag of the force) put M_total 0.2 % and b_total 0.3 % higher in the recovery study
     stop = p.track.length / 2
     plant = Plant(p, theta0=th0, x0=max(-0.999 * stop, min(0.999 * stop, x0)), max_step=MODEL_STEP_S)
     s = plant.s
