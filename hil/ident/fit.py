@@ -467,6 +467,32 @@ def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
     else:
         fit.notes.append("no free decay in the record: L_eq and the pivot friction are START's")
 
+    def pendulum_stage() -> int:
+        """The pendulum on the free decay (and the swing's initial state, 2 more unknowns); evaluations."""
+        w = decay_ws[0]
+        pn = list(PEND)
+        l_min = start.cartpole.l * 1.0001
+
+        def pend_res(vec: np.ndarray) -> np.ndarray:
+            p = to_params(start, {**fit.values, **dict(zip(pn, vec[:3]))})
+            th0, w0, x0_, v0 = w.y0
+            _, th = simulate(p, w, (th0 + vec[3], w0 + vec[4], x0_, v0))
+            return ((th - w.theta) / sth)[w.fit_mask]
+
+        x0 = np.array([max(fit.values["L_eq"], l_min * 1.01), fit.values["pivot_damping"],
+                       fit.values["pivot_coulomb"], 0.0, 0.0])
+        lo = np.array([l_min, 0.0, 0.0, -0.05, -0.5])
+        hi = np.array([100.0, 1.0, 1.0, 0.05, 0.5])
+        scale = np.array([0.01, 1e-4, 1e-4, 1e-3, 1e-2])
+        res = _solve(pend_res, x0, lo, hi, scale, steps=np.full(5, 1e-4))
+        fit.values.update(dict(zip(pn, res.x[:3])))
+        infl = _inflation(res.fun, [res.fun.size])
+        fit.inflation["decay"] = infl
+        fit.std.update(dict(zip(pn, _std(res, 5)[:3] * infl)))
+        fit.residual_rms["decay_theta_quanta"] = float(np.sqrt(np.mean(res.fun**2)))
+        w.y0 = (w.y0[0] + res.x[3], w.y0[1] + res.x[4], w.y0[2], w.y0[3])
+        return int(res.nfev + res.njev * 5)
+
     # stage 2: the cart's scale from the driver's current (else START's, and fitted), then the cart
     ratios = cart_ratios(rec, start)
     fit.ratios = dict(ratios)
@@ -517,6 +543,10 @@ def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
         owners[n0 + k] = owners[n0 + nw + k] = own
         r0 += n
     groups = [np.array([i]) for i in range(n0)] + [np.arange(n0, n0 + nw), np.arange(n0 + nw, n0 + 2 * nw)]
+    if decay_ws:  # the cart's windows swing the pendulum: the cart needs its length first (the decay's
+        # frequency gives it only to 1-2 % at a swing of 1 rad, and that moved M_total by +0.4 %)
+        fit.values.update(cart_values(x0))
+        nfev += pendulum_stage()
     res = _solve(cart_res, x0, lo, hi, scale, steps=steps, groups=groups, owners=owners)
     nfev += res.nfev + res.njev * len(groups)
     fit.values.update(cart_values(res.x))
@@ -537,31 +567,9 @@ def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
     fit.std["force_per_volt"] = float(fpv_std)
     fit.residual_rms["cart_x_quanta"] = float(np.sqrt(np.mean(res.fun**2)))
 
-    # stage 3: the pendulum, on the free decay (and the swing's initial state, 2 more unknowns)
+    # stage 5: the pendulum again, under the fitted cart
     if decay_ws:
-        w = decay_ws[0]
-        pn = list(PEND)
-        l_min = start.cartpole.l * 1.0001
-
-        def pend_res(vec: np.ndarray) -> np.ndarray:
-            p = to_params(start, {**fit.values, **dict(zip(pn, vec[:3]))})
-            th0, w0, x0_, v0 = w.y0
-            _, th = simulate(p, w, (th0 + vec[3], w0 + vec[4], x0_, v0))
-            return ((th - w.theta) / sth)[w.fit_mask]
-
-        x0 = np.array([max(fit.values["L_eq"], l_min * 1.01), fit.values["pivot_damping"],
-                       fit.values["pivot_coulomb"], 0.0, 0.0])
-        lo = np.array([l_min, 0.0, 0.0, -0.05, -0.5])
-        hi = np.array([100.0, 1.0, 1.0, 0.05, 0.5])
-        scale = np.array([0.01, 1e-4, 1e-4, 1e-3, 1e-2])
-        res = _solve(pend_res, x0, lo, hi, scale, steps=np.full(5, 1e-4))
-        nfev += res.nfev + res.njev * 5
-        fit.values.update(dict(zip(pn, res.x[:3])))
-        infl = _inflation(res.fun, [res.fun.size])
-        fit.inflation["decay"] = infl
-        fit.std.update(dict(zip(pn, _std(res, 5)[:3] * infl)))
-        fit.residual_rms["decay_theta_quanta"] = float(np.sqrt(np.mean(res.fun**2)))
-        w.y0 = (w.y0[0] + res.x[3], w.y0[1] + res.x[4], w.y0[2], w.y0[3])
+        nfev += pendulum_stage()
     fit.evaluations = nfev
     return fit, ws
 
