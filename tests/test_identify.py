@@ -288,6 +288,9 @@ def test_the_identify_sweep_kind_gives_a_recovery_row_for_a_hidden_rig():
     summary = summarize([row])
     assert summary["params"]["M_total"]["within"] == 1 and summary["as_good_as_true"] == 1
     assert "| M_total | 1/1" in markdown(summary)
+    from hil.sweep import report  # hil sweep's summary carries the recovery table for these rows
+
+    assert "recovery: 1 of 1 rigs identified" in report.markdown(report.summarize([row], ()))
 
 
 def test_an_identify_run_with_an_unknown_option_is_a_failed_row():
