@@ -5,17 +5,21 @@ cubic through the counts around it; the two speeds are unknowns of the fit: mult
 recorded commands, each acting from its own stamp, and compared with the encoder counts. Residuals are in
 units of the quantisation noise (resolution / sqrt(12)) against the count's centre, the unbiased reading
 of a floored count: a model as good as the encoders gives an RMS of about 1. scipy's ``least_squares``
-(trust region, bounds, soft-L1 loss) fits, in three stages:
+(trust region, bounds, soft-L1 loss) fits, in stages:
 
 1. the pendulum's frequency and decay from the free swing, read off its zero crossings and peaks;
-2. the cart: total moving mass, force per volt, total viscous damping, Coulomb friction and the stiction
-   above it, on the cart windows (x residuals);
+2. the motor from the driver's current (:func:`motor_from_current`): R and Ke Kg / r, hence the force per
+   volt, the cart's absolute scale (the motion alone does not fix it);
 3. the pendulum: equivalent length (J + m l^2)/(m l), pivot damping and pivot Coulomb friction, and the
-   swing's initial state, on the free decay (theta residuals).
+   swing's initial state, on the free decay (theta residuals), under the cart's first guess;
+4. the cart: total moving mass, total viscous damping, Coulomb friction and the stiction above it, per
+   force per volt, on the cart windows (x residuals); the scale too when there is no current;
+5. the pendulum again, under the fitted cart.
 
 What the data determine, and so what is fitted, are these combinations; the physical split comes from the
 START parameters (see :func:`to_params`). One window in four, and the last 30 % of the decay, are held out
-for validation. Confidence intervals: the Gauss-Newton covariance s^2 (J^T J)^-1 at the solution.
+for validation. Confidence intervals: the Gauss-Newton covariance s^2 (J^T J)^-1 at the solution, widened
+by the residuals' integrated autocorrelation (:func:`_inflation`).
 """
 
 from __future__ import annotations
