@@ -464,7 +464,11 @@ class Controller:
         return 0.0
 
     def finish(self) -> None:
-        """Time update of the estimator with the input that was applied."""
+        """Time update of the estimator with the input that was applied; none while swinging outside the
+        catch region (the filter is seeded there: predicting the upright model through a swing of seconds
+        grows its covariance to a rank-one matrix whose next update cannot be inverted)."""
+        if self.mode == Mode.SWING_UP and self.in_catch_since is None:
+            return
         self.estimator.predict(self.u)
 
     def catch_up(self, t: float, dt: float, max_steps: int = 50) -> int:
@@ -475,7 +479,8 @@ class Controller:
         gated away. Returns the extra steps taken (at most ``max_steps``; longer gaps are stale data).
         """
         last, self._last_t = self._last_t, t
-        if last is None or not self.estimator.initialised:
+        swinging = self.mode == Mode.SWING_UP and self.in_catch_since is None  # no filter there: see finish
+        if last is None or not self.estimator.initialised or swinging:
             return 0
         steps = min(max_steps, round((t - last) / dt) - 1)
         for _ in range(max(0, steps)):
