@@ -68,6 +68,46 @@ def test_a_rig_ten_percent_off_the_design_in_both_masses_and_length_still_swings
     assert r.summary["swing_up"]["swing_up_time_s"] < 8.0
 
 
+def vm_rig_swing(perturbation: float, *, catch_region: bool, sets: tuple[str, ...] = (),
+                 duration: float = 30.0) -> SimResult:
+    """The SocketCAN suite's slow rig (tests/socketcan/vm_rig.py: 25 Hz, a 0.8 m pendulum on 0.35 m of
+    track), lock-step from hanging, with the design ``hil design`` freezes for it (its catch region) or
+    without one."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent / "socketcan"))
+    from vm_rig import OVERRIDES, RATE_HZ
+
+    from hil.app.catch_region import with_catch_region
+
+    p = params_mod.load("default", [*OVERRIDES, *sets])
+    d = make_design(p, kind="voltage", rate=RATE_HZ)
+    if catch_region:
+        d = with_catch_region(p, d)
+    return run_sim(p, d, SimConfig(duration=duration, theta0=math.pi + perturbation, rate=RATE_HZ, swing_up=True))
+
+
+@pytest.mark.parametrize(("perturbation", "catch_region"), [(1e-3, True), (-0.02, False), (0.05, True)])
+def test_the_socketcan_suites_slow_rig_swings_up_at_25_hz_and_balances(perturbation: float,
+                                                                       catch_region: bool) -> None:
+    """A long pendulum's slow swing: the pumping is held to what the track takes (omega^2 x_guard), the
+    guard brakes two periods early, and a pass over the top too fast to catch lowers the target."""
+    r = vm_rig_swing(perturbation, catch_region=catch_region)
+    s, su = r.summary, r.summary["swing_up"]
+    assert s["balanced"], s["reason"]
+    assert su["swing_up_time_s"] < 25.0
+    assert s["end_stop_impacts"] == 0 and s["max_abs_x_m"] < 0.35
+    assert s["max_abs_voltage_v"] <= s["voltage_limit_v"] + 1e-9
+
+
+def test_a_swing_of_seconds_that_runs_out_of_time_ends_in_the_safe_stop() -> None:
+    """15 s of gentle pumping at 25 Hz: the balance filter is not run through the swing (predicting the
+    upright model for seconds once made its next update singular: an exception, not a safe stop)."""
+    r = vm_rig_swing(1e-3, catch_region=False, sets=("swingup.a_max=0.5", "limits.swing_time=15"), duration=17.0)
+    assert_safe_stop(r, "swing-up time limit")
+
+
 def assert_safe_stop(r: SimResult, reason: str) -> None:
     """Ended in FAULT naming ``reason``, the driver disabled and at 0 V."""
     assert r.node.ctl.mode == Mode.FAULT
@@ -83,7 +123,9 @@ def test_the_swing_time_limit_stops_the_motor() -> None:
 
 
 def test_the_swing_travel_limit_stops_the_motor() -> None:
-    r = swing(sets=("limits.swing_x_max=0.03",), duration=3.0)
+    # an explicit a_max: the one derived from the track (omega^2 x_guard) would pump so gently inside a
+    # 3 cm limit that the guard keeps the cart in
+    r = swing(sets=("limits.swing_x_max=0.03", "swingup.a_max=3.8"), duration=3.0)
     assert_safe_stop(r, "swing-up travel limit")
     assert r.summary["max_abs_x_m"] < 0.05
 
@@ -95,8 +137,9 @@ def test_the_swing_energy_limit_stops_the_motor() -> None:
 
 
 def test_a_failed_catch_goes_back_to_swing_up_and_the_last_attempt_ends_in_a_safe_stop() -> None:
-    # a 0.02 rad angle limit: every catch falls out of it at once
-    r = swing(sets=("limits.theta_max=0.02", "limits.catch_angle=0.02", "swingup.attempts=2",
+    # a 0.03 rad angle limit: every catch falls out of it at once (in a 0.02 rad window the pendulum passes
+    # through faster than the 20 ms a catch takes, however slow the target search makes it)
+    r = swing(sets=("limits.theta_max=0.03", "limits.catch_angle=0.03", "swingup.attempts=2",
                     "limits.swing_energy=0.95"), duration=15.0)
     su = r.summary["swing_up"]
     assert [a["outcome"] for a in su["attempts"]] == ["fell", "fell"]

@@ -32,7 +32,7 @@ from hil.control.design import Design
 from hil.control.estimator import StateEstimator
 from hil.control.interfaces import Command, Reading
 from hil.control.monitor import InnovationMonitor, SampleGate
-from hil.control.swingup import SwingObserver, SwingUp
+from hil.control.swingup import SwingObserver, SwingUp, TargetSearch
 from hil.params import RigParams
 
 
@@ -158,12 +158,19 @@ class Controller:
         self._resync = False  # set by catch_up: take the next sample without the innovation gate
         self.stage_times = (0.0, 0.0)  # the last timed update's (estimate + supervise, control + predict) [s]
         self.stage_end = 0.0  # the timer's reading at the end of the last timed update [s]
-        self.swing = swing
+        self.swing = swing.at_period(design.dt) if swing is not None else None
         self.observer = SwingObserver(design.dt, swing.bandwidth) if swing is not None else None
         self.swing_start: float | None = None  # the first swing-up start [s]
         self.swing_starts: list[float] = []  # every entry into SWING_UP [s]
         self.attempts: list[list] = []  # each catch: [time [s], outcome: "balancing" | "fell" | "lost"]
         self.swing_peak_x = 0.0  # the largest |x| [m] while swinging
+        # the target energy's search between visits to the upper half (each pass over the top not caught,
+        # each turn back short of upright after one): hil.control.swingup.TargetSearch
+        self.target = TargetSearch(self.swing.tuning.e0_margin) if self.swing is not None else None
+        self.swing_misses = 0  # passes over the top while swinging that were not caught
+        self._swing_side = 0  # the side of upright this visit of the upper half came up on (0: in the lower half)
+        self._visit_judged = False  # this visit has been counted (a pass or a turn)
+        self._visit_peak = 0.0  # the largest energy above upright in this visit [fraction of 2 m g l]
         self._obs_time: float | None = None  # the observer's last sample time [s]
         self._catch_rows = catch_excursion_rows(design) if swing is not None else np.zeros((0, 4))
 
@@ -285,6 +292,7 @@ class Controller:
         """Enter SWING_UP (the observer keeps running: it is updated on every sample in every mode)."""
         self.mode = Mode.SWING_UP
         self.in_catch_since = None
+        self._swing_side = 0
         if self.swing_start is None:
             self.swing_start = t
         self.swing_starts.append(t)
@@ -335,6 +343,7 @@ class Controller:
         self.swing_peak_x = max(self.swing_peak_x, abs(obs.x))
         assert self.swing_start is not None
         e = sw.energy_fraction(obs.theta, th_dot)
+        self._count_pass(th, th_dot, e)
         if t - self.swing_start > sw.time:
             self._fault(t, f"swing-up time limit: {t - self.swing_start:.2f} s > {sw.time:g} s")
         elif abs(obs.x) > sw.x_max:
@@ -355,6 +364,38 @@ class Controller:
                 self.attempts.append([t, "balancing"])
                 self.innovations.reset()
         return True
+
+    def _count_pass(self, theta: float, theta_dot: float, energy: float) -> None:
+        """One visit of the upper half while swinging (theta from upright [rad], rate [rad/s], the energy
+        above upright [fraction of 2 m g l]), judged once: a pass over the top (theta changed sign) is a
+        missed catch, the pendulum came too fast for the catch region (a long pendulum's catch takes less
+        speed than the target's margin gives it); a turn back (moving away from upright on the side it
+        came up) after the energy had reached the target came too slow. The target's margin
+        follows (:class:`TargetSearch`); the next visit counts once the pendulum has been in the lower half."""
+        assert self.swing is not None and self.target is not None
+        side = (theta > 0) - (theta < 0) if abs(theta) < 0.5 * math.pi else 0
+        if not side:
+            self._swing_side = 0
+            return
+        if self._swing_side == 0:
+            self._swing_side, self._visit_judged, self._visit_peak = side, False, energy
+            return
+        self._visit_peak = max(self._visit_peak, energy)
+        if self._visit_judged or self.in_catch_since is not None:  # a catch under way: not a miss yet
+            return
+        margin = self.target.margin
+        if side != self._swing_side:
+            self.swing_misses += 1
+            margin = self.target.passed_over()
+        elif theta_dot * side > 0 and self._visit_peak >= margin:
+            margin = self.target.turned_short()
+        elif theta_dot * side > 0:  # turned back below the target: the energy is still on its way up
+            self._visit_judged = True
+            return
+        else:
+            return
+        self.swing = self.swing.with_margin(margin)
+        self._visit_judged = True
 
     def _seed_estimator(self, theta: float, theta_dot: float, x: float, x_dot: float) -> None:
         """Restart the Kalman filter at the observer's state (positions and velocities)."""

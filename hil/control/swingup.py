@@ -23,7 +23,7 @@ pendulum's reaction on the cart).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from hil.params import CartPole, Drive, RigParams, swing_a_max
 
@@ -54,7 +54,9 @@ class SwingTuning:
     (E - E0) / (2 m g l) (large: bang-bang until close to E0); k_x [1/s^2], k_v [1/s] the cart centring;
     x_guard [m] the travel the guard keeps the cart inside; e0_margin [-] the target E0 as a fraction of
     2 m g l above upright (a little extra carries the pendulum through friction to the catch). No defaults
-    here: they live once, in :class:`hil.params.SwingUpTuning` (:meth:`SwingUp.from_params`)."""
+    here: they live once, in :class:`hil.params.SwingUpTuning` (:meth:`SwingUp.from_params`). lead [s]: how
+    long the cart runs on before a command acts (the sample's age, the observer's lag, the hold until the
+    next command: :data:`LEAD_PERIODS` loop periods, set by :meth:`SwingUp.at_period`; 0 an ideal loop)."""
 
     a_max: float
     k: float
@@ -62,6 +64,20 @@ class SwingTuning:
     k_v: float
     x_guard: float
     e0_margin: float
+    lead: float = 0.0
+
+
+def natural_frequency(cp: CartPole) -> float:
+    """omega = sqrt(m g l / J_p) [rad/s]: the hanging pendulum's small swings."""
+    return math.sqrt(cp.m * cp.g * cp.l / pivot_inertia(cp))
+
+
+def track_a_max(cp: CartPole, x_guard: float) -> float:
+    """The largest pumping acceleration [m/s^2] the track holds: omega^2 x_guard. Pumping at the pendulum's
+    own frequency, an acceleration of amplitude a moves the cart a / omega^2 either side, which must fit
+    inside the guard: more only runs the cart into the guard, whose braking takes the energy out again (a
+    long pendulum's slow swing on a short track)."""
+    return natural_frequency(cp) ** 2 * x_guard
 
 
 def wanted_acceleration(cp: CartPole, tune: SwingTuning, theta: float, theta_dot: float, x: float,
@@ -75,10 +91,11 @@ def wanted_acceleration(cp: CartPole, tune: SwingTuning, theta: float, theta_dot
     pump = tune.a_max * max(-1.0, min(1.0, tune.k * (e - e0) / depth)) * direction
     a = pump - (tune.k_x * x + tune.k_v * x_dot)
     a = max(-tune.a_max, min(tune.a_max, a))
-    # the guard: moving outwards, the distance braking at a_max needs must fit inside x_guard
+    # the guard: moving outwards, the distance the cart runs on for ``lead`` and then braking at a_max must
+    # fit inside x_guard
     if x_dot != 0.0:
         outward = math.copysign(1.0, x_dot)
-        stop_at = x + outward * x_dot**2 / (2.0 * tune.a_max)
+        stop_at = x + x_dot * tune.lead + outward * x_dot**2 / (2.0 * tune.a_max)
         if outward * stop_at >= tune.x_guard:
             a = -outward * tune.a_max
     return a
@@ -160,6 +177,38 @@ class SwingObserver:
 # the track guard keeps the cart inside this share of limits.swing_x_max: braking at a_max overshoots
 # the guard by what one control period and the drive's lag add, which must stay inside the limit
 GUARD_SHARE = 0.8
+# a command acts on the cart about two loop periods after the state it answers was sampled: the sample's age
+# (up to a period), the observer's lag (its rate is nearly a difference of the last two samples at a slow
+# loop: half a period) and the zero-order hold (half a period)
+LEAD_PERIODS = 2.0
+# a pass over the top that was not caught halves the target's margin above upright (while no smaller margin
+# has fallen short): the next pass comes slower (the rate at upright goes with the square root of the margin)
+MISS_FACTOR = 0.5
+
+
+@dataclass
+class TargetSearch:
+    """The target's margin above upright [fraction of 2 m g l], searched between the pendulum's visits to
+    the upper half: a pass over the top that was not caught was too fast (too much margin), a turn back
+    short of upright after such a pass too slow. Between the two it bisects; before any pass it keeps
+    the configured margin (turning back while the energy is still being pumped up is no miss)."""
+
+    margin: float
+    too_fast: float | None = None  # the last margin that passed over the top uncaught
+    too_slow: float | None = None  # the last margin that turned back short of upright after a pass
+
+    def passed_over(self) -> float:
+        """A pass over the top, not caught: the new margin."""
+        self.too_fast = self.margin
+        self.margin = 0.5 * (self.too_slow + self.margin) if self.too_slow is not None else MISS_FACTOR * self.margin
+        return self.margin
+
+    def turned_short(self) -> float:
+        """A turn back short of upright: the new margin (unchanged before any pass over the top)."""
+        if self.too_fast is not None:
+            self.too_slow = self.margin
+            self.margin = 0.5 * (self.margin + self.too_fast)
+        return self.margin
 
 
 @dataclass(frozen=True)
@@ -191,11 +240,20 @@ class SwingUp:
         """The swing-up of the design's parameters: ``limits.swing_*`` and the ``swingup`` section."""
         su, lim = p.swingup, p.limits
         x_max = min(lim.swing_x_max, lim.x_max)
-        tune = SwingTuning(a_max=swing_a_max(p), k=su.k, k_x=su.k_x, k_v=su.k_v,
+        a_max = swing_a_max(p) if su.a_max > 0 else min(swing_a_max(p), track_a_max(p.cartpole, GUARD_SHARE * x_max))
+        tune = SwingTuning(a_max=a_max, k=su.k, k_x=su.k_x, k_v=su.k_v,
                            x_guard=GUARD_SHARE * x_max, e0_margin=su.e0_margin)
         return cls(cartpole=p.cartpole, drive=p.drive, tuning=tune, voltage=min(lim.swing_voltage, p.driver.v_limit),
                    time=lim.swing_time, x_max=x_max, energy=lim.swing_energy, attempts=su.attempts,
                    catch_rate=su.catch_rate, catch_x_share=su.catch_x_share)
+
+    def at_period(self, dt: float) -> SwingUp:
+        """This swing-up for a loop of period dt [s]: the guard's lead :data:`LEAD_PERIODS` x dt."""
+        return replace(self, tuning=replace(self.tuning, lead=LEAD_PERIODS * dt))
+
+    def with_margin(self, e0_margin: float) -> SwingUp:
+        """This swing-up with another target margin above upright [fraction of 2 m g l]."""
+        return replace(self, tuning=replace(self.tuning, e0_margin=e0_margin))
 
     def command(self, theta: float, theta_dot: float, x: float, x_dot: float) -> float:
         """The voltage [V] of the energy law in the state (theta absolute [rad], rates), clamped to ``voltage``."""

@@ -6,6 +6,11 @@ performance, so the rig is made slower to fall: a pendulum of 0.8 m to its centr
 falls with e-folding 0.33 s instead of 0.19 s, needs more track (soft limit 0.35 m), and the loop runs
 at 25 Hz, which leaves the two processes most of the VM's time. The supervision times scale with it:
 20 ms of stale data is less than a period at 25 Hz; both timeouts are 0.5 s.
+
+Swing-up (the swing-up scenario; docs/swing-up.md): the 0.8 m pendulum swings with a 2.1 s period, and the
+energy a cart pumps per swing is bounded by its travel, so it needs about five swings: 12-15 s in lock-step
+(the default limits.swing_time of 15 s would stop it). It gets 40 s, and 0.3 m of its 0.35 m track to swing
+in (the default 0.25 m makes it 17-19 s).
 """
 
 RATE_HZ = 25
@@ -13,5 +18,7 @@ STALE_TIME_S = 0.5
 WATCHDOG_S = 0.5
 PEND_M, PEND_L = 0.109, 0.8
 PEND_J = PEND_M * (2 * PEND_L) ** 2 / 12  # uniform rod about its centre
+SWING_X_MAX_M, SWING_TIME_S = 0.3, 40.0
 OVERRIDES = (f"control.rate={RATE_HZ}", f"encoders.rate={RATE_HZ}", f"limits.stale_time={STALE_TIME_S}",
-             f"driver.watchdog={WATCHDOG_S}", f"cartpole.l={PEND_L}", f"cartpole.J={PEND_J:.6g}", "limits.x_max=0.35")
+             f"driver.watchdog={WATCHDOG_S}", f"cartpole.l={PEND_L}", f"cartpole.J={PEND_J:.6g}", "limits.x_max=0.35",
+             f"limits.swing_x_max={SWING_X_MAX_M}", f"limits.swing_time={SWING_TIME_S}")
