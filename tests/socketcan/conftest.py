@@ -7,10 +7,11 @@ Linux machine with ``vcan0`` up and can-utils installed. ``tools/run_socketcan_t
   how to run them (the ordinary ``pytest`` must pass on a machine whose kernel has no CAN).
 * Inside the VM anything missing is a failure, never a skip.
 
-The three scenarios (rig started first / controller started first / each process restarted) run once
-per session: on ``vcan0``, ``vcan1`` and ``vcan2`` with their slow start-ups overlapped when all three
-exist (the VM creates them), else one after the other on ``vcan0``. Logs, captures and both processes' output go
-to ``$PENDULUM_HIL_RESULTS/socketcan`` (the VM's writable share) or to pytest's temporary directory.
+The four scenarios (rig started first / controller started first / each process restarted / swing-up from
+hanging with a SIGINT mid-swing) run once per session: on ``vcan0`` to ``vcan3`` with their slow start-ups
+overlapped when they exist (the VM creates them), else one after the other on ``vcan0``. Logs, captures
+and both processes' output go to ``$PENDULUM_HIL_RESULTS/socketcan`` (the VM's writable share) or to pytest's
+temporary directory.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import pytest
 
 IN_VM = os.environ.get("PENDULUM_HIL_IN_VM") == "1"
 CHANNEL = "vcan0"
-MORE_CHANNELS = ("vcan1", "vcan2")
+MORE_CHANNELS = ("vcan1", "vcan2", "vcan3")
 ARPHRD_CAN = 280
 HOW_TO_RUN = ("to run them use tools/run_socketcan_tests (it boots a small VM with vcan0 when this kernel has no "
               "CAN), or bring vcan0 up first: sudo tools/vcan-up; can-utils provides candump/cansend")
@@ -78,7 +79,7 @@ def socketcan_bus() -> str:
 
 @pytest.fixture(scope="session")
 def can_channels(socketcan_bus: str) -> Iterator[list[str]]:
-    """The buses the scenarios run on: vcan0, and vcan1 and vcan2 if they are up or (in the VM) can be made."""
+    """The buses the scenarios run on: vcan0, and vcan1 to vcan3 if they are up or (in the VM) can be made."""
     created = []
     for name in MORE_CHANNELS:
         if socketcan_problems(name) and IN_VM and not Path("/sys/class/net", name).exists():
@@ -103,12 +104,35 @@ def results_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def loop_runs(can_channels: list[str], results_dir: Path) -> dict:
-    """The scenarios, run once: ``{"rig-first": LoopRun, "hil-first": LoopRun, "restarts": LoopRun}``."""
-    from socketcan_harness import run_hil_first, run_restarts, run_rig_first
+    """The scenarios, run once: ``{"rig-first": LoopRun, "hil-first": LoopRun, "restarts": LoopRun,
+    "swing-up": LoopRun}``."""
+    from socketcan_harness import run_hil_first, run_restarts, run_rig_first, run_swing_up
 
     t0 = time.time()
     parallel = len(can_channels) >= 3
-    if parallel:
+    if len(can_channels) >= 4:
+        # The swing-up's first controller starts with the others and waits in IDLE on vcan3; its rig starts
+        # once the restarts scenario is over (its new controller's start-up cannot overlap anything either)
+        up_hf, go_hf, up_rs, go_rs, up_su, go_su = (threading.Event() for _ in range(6))
+        with ThreadPoolExecutor(max_workers=3) as pool:
+            hil_first = pool.submit(run_hil_first, can_channels[1], results_dir / "hil-first", up=up_hf, go=go_hf)
+            restarts = pool.submit(run_restarts, can_channels[2], results_dir / "restarts", up=up_rs, go=go_rs)
+            swing = pool.submit(run_swing_up, can_channels[3], results_dir / "swing-up", up=up_su, go=go_su)
+            try:
+                try:
+                    try:
+                        runs = {"rig-first": run_rig_first(can_channels[0], results_dir / "rig-first",
+                                                           after=(up_hf, up_rs, up_su))}
+                    finally:
+                        go_hf.set()
+                    runs["hil-first"] = hil_first.result()
+                finally:
+                    go_rs.set()
+                runs["restarts"] = restarts.result()
+            finally:
+                go_su.set()
+            runs["swing-up"] = swing.result()
+    elif parallel:
         # Two balancing loops at once starve each other on the VM's two CPUs; the controllers' start-ups
         # (imports: 50-60 s each in the VM) are what overlaps. The hil-first and the restarts controllers
         # start at once on vcan1 and vcan2 and wait in IDLE; the rig-first scenario's balance window opens
@@ -128,11 +152,13 @@ def loop_runs(can_channels: list[str], results_dir: Path) -> dict:
             finally:
                 go_rs.set()
             runs["restarts"] = restarts.result()
+        runs["swing-up"] = run_swing_up(can_channels[0], results_dir / "swing-up")
     else:
         runs = {"rig-first": run_rig_first(can_channels[0], results_dir / "rig-first"),
                 "hil-first": run_hil_first(can_channels[0], results_dir / "hil-first"),
-                "restarts": run_restarts(can_channels[0], results_dir / "restarts")}
-    _RUNS.update(runs, _wall=time.time() - t0, _parallel=parallel)
+                "restarts": run_restarts(can_channels[0], results_dir / "restarts"),
+                "swing-up": run_swing_up(can_channels[0], results_dir / "swing-up")}
+    _RUNS.update(runs, _wall=time.time() - t0, _parallel=parallel, _channels=can_channels)
     return runs
 
 
@@ -143,9 +169,9 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
     from socketcan_harness import timing_summary
 
     terminalreporter.section("socketcan scenarios")
-    mode = "overlapped on vcan0, vcan1 and vcan2" if _RUNS["_parallel"] else "one after the other on vcan0"
-    terminalreporter.write_line(f"the three scenarios {mode}: {_RUNS['_wall']:.1f} s")
-    for name in ("rig-first", "hil-first", "restarts"):
+    mode = f"overlapped on {', '.join(_RUNS['_channels'])}" if _RUNS["_parallel"] else "one after the other on vcan0"
+    terminalreporter.write_line(f"the four scenarios {mode}: {_RUNS['_wall']:.1f} s")
+    for name in ("rig-first", "hil-first", "restarts", "swing-up"):
         run = _RUNS.get(name)
         if run is not None:
             terminalreporter.write_line(f"{name}: {timing_summary(run)}")

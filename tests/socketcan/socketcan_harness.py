@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import json
+import math
 import os
 import shutil
 import signal
@@ -28,6 +29,8 @@ from typing import Any
 
 import can
 
+from hil import params as params_mod
+from hil.node.rig_io import calibrate
 from hil.protocol import DriverStatus, EncoderSample, Heartbeat, MotorCommand, NodeState, default_codec
 
 CODEC = default_codec()
@@ -44,6 +47,8 @@ MARKER_ID = 0x7FF  # sent once before anything starts: proves candump recorded f
 # Both processes get the same overrides: one rig definition.
 from vm_rig import OVERRIDES, RATE_HZ, STALE_TIME_S, WATCHDOG_S  # noqa: E402
 
+SUITE_PARAMS = params_mod.load("default", list(OVERRIDES))  # the calibration a bus observer reads samples with
+
 # The emulated VM runs Python ~18x slower and pauses processes for 10-100 ms thousands of times a
 # minute; with the 5 ms default the simulated rig would pause through each and run in slow motion
 # against the controller's real time. 50 ms: short pauses are physics, long ones still freeze the world.
@@ -54,6 +59,16 @@ INJECT_AFTER_S = 3.0  # injections start this long into the balance
 AFTER_INJECTIONS_S = 2.5  # and the balance goes on at least this long after the last one
 HIL_START_TIMEOUT_S = float(os.environ.get("PENDULUM_HIL_START_TIMEOUT", "240"))  # imports take ~40 s in the VM
 RIG_START_TIMEOUT_S = 90.0
+# The swing-up scenario: the swing the controller is stopped in (SIGINT) SWING_AFTER_S after the driver is
+# first seen driven with the pendulum more than SWING_FAR_RAD from upright (|applied| > SWING_VOLTS_V); the new
+# controller must hold the pendulum within UPRIGHT_RAD of upright for UPRIGHT_HOLD_S, within SWING_UP_TIMEOUT_S
+# of its first heartbeat (the swing takes 12-15 s in lock-step; vm_rig.py).
+SWING_AFTER_S = 2.0
+SWING_FAR_RAD = 1.0
+SWING_VOLTS_V = 0.5
+UPRIGHT_RAD = 0.05
+UPRIGHT_HOLD_S = 3.0
+SWING_UP_TIMEOUT_S = 120.0
 # As root (the VM), the two processes' loops run SCHED_FIFO: the controller's start-up, the test's own
 # listeners and the other scenario's idle controller must not preempt them (the emulated VM has 2 CPUs).
 REALTIME = os.geteuid() == 0 and os.environ.get("PENDULUM_HIL_SOCKETCAN_FIFO", "1") != "0"
@@ -719,6 +734,114 @@ def run_restarts(channel: str, outdir: Path, *, up: threading.Event | None = Non
     return run
 
 
+def pendulum_angle(rec: EncoderSample) -> float:
+    """The pendulum's angle from upright [rad], in [-pi, pi), of a sample (the rig's calibration)."""
+    return calibrate(SUITE_PARAMS.encoders, rec)[0]
+
+
+def swinging(monitor: Monitor) -> Callable[[Frame, Any], bool]:
+    """Predicate: the driver reports itself enabled and driven (|applied| > SWING_VOLTS_V) while the last
+    sample has the pendulum far from upright (more than SWING_FAR_RAD): what a bus observer sees of a swing."""
+
+    def seen(f: Frame, rec: Any) -> bool:
+        if not (isinstance(rec, DriverStatus) and rec.enabled and abs(rec.applied_voltage) > SWING_VOLTS_V):
+            return False
+        sample = monitor.latest(EncoderSample)
+        return sample is not None and abs(pendulum_angle(sample)) > SWING_FAR_RAD
+
+    return seen
+
+
+def run_swing_up(channel: str, outdir: Path, *, up: threading.Event | None = None,
+                 go: threading.Event | None = None) -> LoopRun:
+    """Swing-up from hanging over the bus (issue 10): ``firmware-sim --start hanging`` and ``hil run --swing-up``.
+
+    The controller starts first and waits in IDLE (``up`` / ``go`` as in :func:`run_hil_first`); the rig
+    starts hanging and the controller swings it. Mid-swing (SWING_AFTER_S after the driver first reports
+    itself driven with the pendulum far from upright) the controller gets SIGINT (event ``sigint``): it must
+    send 0 V and Enable=0 and exit 0. The rig stays up, the pendulum swinging freely; a new controller
+    (``hil2``, ``--swing-up``) starts, swings it up and balances: event ``balanced`` once the samples have
+    kept the pendulum within UPRIGHT_RAD of upright for UPRIGHT_HOLD_S with the driver enabled. Then the
+    new controller and the rig are stopped (SIGTERM, by PID).
+    """
+    with scenario(channel, "swing-up", outdir) as (sc, run):
+        hil = sc.controller_first("--swing-up", up=up, go=go)
+        assert sc.monitor is not None
+        monitor = sc.monitor
+        mark = sc.mark()
+        rig = sc.start_rig("--start", "hanging")
+        sc.wait(lambda f, rec: isinstance(rec, EncoderSample), RIG_START_TIMEOUT_S,
+                "firmware-sim never sent an EncoderSample", proc="rig", since=mark)
+        first = sc.wait(swinging(monitor), 60, "the controller never drove the hanging pendulum (a swing)",
+                        proc="hil", since=mark)
+        run.events["swinging"] = first.t
+        sc.sleep_until(first.t + SWING_AFTER_S)
+        if not hil.alive():
+            raise ScenarioError(f"hil exited with {hil.popen.poll()} mid-swing ({hil.own_words()})")
+        run.events["sigint"] = hil.signal(signal.SIGINT)
+        if hil.wait(30) is None:
+            raise ScenarioError("hil did not exit within 30 s of SIGINT")
+        run.events["hil_exited"] = hil.ended or time.time()
+        mark = sc.mark()
+        hil2 = sc.start_hil("--swing-up", key="hil2")
+        up2 = sc.wait(heartbeat_in("hil"), HIL_START_TIMEOUT_S, "the new hil never sent a heartbeat", proc="hil2",
+                      since=mark)
+        run.events["hil2_up"] = up2.t
+        sc.realtime("hil2")
+        held_since: float | None = None
+        deadline = time.monotonic() + SWING_UP_TIMEOUT_S
+        index = sc.mark()
+        while held_since is None or time.time() - held_since < UPRIGHT_HOLD_S:
+            if time.monotonic() > deadline or not hil2.alive() or not rig.alive():
+                words = hil2.own_words() if not hil2.alive() else ""
+                raise ScenarioError(f"the new controller did not swing the pendulum up and balance it within "
+                                    f"{SWING_UP_TIMEOUT_S:g} s" + (f" (hil2 exited: {words})" if words else ""))
+            for f, rec in monitor.snapshot(index):
+                index += 1
+                if isinstance(rec, EncoderSample):
+                    status = monitor.latest(DriverStatus)
+                    near = abs(pendulum_angle(rec)) < UPRIGHT_RAD and status is not None and status.enabled
+                    held_since = (held_since or f.t) if near else None
+            time.sleep(0.05)
+        run.events["balanced"] = held_since
+        run.events["stop_hil2"] = hil2.signal(signal.SIGTERM)
+        hil2.wait(30)
+        run.events["stop_rig"] = rig.signal(signal.SIGTERM)
+        rig.wait(30)
+    return run
+
+
+def stop_command_after(run: LoopRun, t: float, cmds: Sequence[Frame] | None = None) -> Frame | None:
+    """The first MotorCommand with 0 V and Enable=0 on the bus after wall time ``t``."""
+    for f in cmds if cmds is not None else run.frames_of("MotorCommand"):
+        if f.t > t:
+            rec = f.record()
+            if rec.voltage == 0.0 and not rec.enable:
+                return f
+    return None
+
+
+def first_driven_command(run: LoopRun, t: float) -> Frame | None:
+    """The first MotorCommand with Enable=1 after wall time ``t``."""
+    return next((f for f in run.frames_of("MotorCommand") if f.t > t and f.record().enable), None)
+
+
+def swing_up_summary(run: LoopRun, cmds: Sequence[Frame]) -> list[str]:
+    """The swing-up scenario's figures: SIGINT to the 0 V frame, the new controller's swing to balance."""
+    ev, parts = run.events, []
+    if "sigint" in ev:
+        off = stop_command_after(run, ev["sigint"], cmds)
+        if off is not None:
+            parts.append(f"SIGINT mid-swing to a 0 V, Enable=0 frame {1e3 * (off.t - ev['sigint']):.0f} ms")
+    if "hil2_started" in ev and ev.get("balanced"):
+        driven = first_driven_command(run, ev["hil2_started"])
+        if driven is not None:
+            parts.append(f"new controller swung up in {ev['balanced'] - driven.t:.1f} s (first driven command to "
+                         f"{UPRIGHT_HOLD_S:g} s within {math.degrees(UPRIGHT_RAD):.0f} deg of upright)")
+        parts.append(f"new controller started to balanced {ev['balanced'] - ev['hil2_started']:.1f} s")
+    return parts
+
+
 def timing_summary(run: LoopRun) -> str:
     """One line of what a scenario measured: start-up times, balance, stop latencies, gaps."""
     parts = [f"FAILED ({run.failure})"] if run.failure else []
@@ -734,7 +857,7 @@ def timing_summary(run: LoopRun) -> str:
             parts.append(f"{name} start-up {t - ev[key]:.1f} s")
     hb = [(f.t, f.record().state) for f in loop if f.id == IDS["HeartbeatHil"]]
     active = [t for t, s in hb if s == NodeState.ACTIVE]
-    if active and run.order != "restarts":  # there: three balances, told apart by the restart lines below
+    if active and run.order not in ("restarts", "swing-up"):  # there: told apart by the lines below
         parts.append(f"balanced {active[-1] - active[0]:.1f} s")
     cmds = [f for f in loop if f.id == IDS["MotorCommand"]]
     if "watchdog_tripped" in ev and cmds:
@@ -752,6 +875,8 @@ def timing_summary(run: LoopRun) -> str:
                 parts.append(f"{label} started to caught {ev[caught] - ev[started]:.1f} s")
         if "link_down" in ev and "hil2_exited" in ev:
             parts.append(f"interface down: the controller exited {ev['hil2_exited'] - ev['link_down']:.2f} s later")
+    if run.order == "swing-up":
+        parts += swing_up_summary(run, cmds)
     samples = [f.t for f in loop if f.id == IDS["EncoderSample"]]
     if len(samples) > 1 and run.order != "restarts":  # there the rig is away for seconds on purpose
         gaps = [b - a for a, b in itertools.pairwise(samples)]
