@@ -8,8 +8,9 @@ Linux machine with ``vcan0`` up and can-utils installed. ``tools/run_socketcan_t
 * Inside the VM anything missing is a failure, never a skip.
 
 The four scenarios (rig started first / controller started first / each process restarted / swing-up from
-hanging with a SIGINT mid-swing) run once per session: on ``vcan0`` to ``vcan3`` with their slow start-ups
-overlapped when they exist (the VM creates them), else one after the other on ``vcan0``. Logs, captures
+hanging with a SIGINT mid-swing) run once per session: the first three on ``vcan0``, ``vcan1`` and ``vcan2``
+with their slow start-ups overlapped, then the swing-up on ``vcan3``, when those exist (the VM creates
+them), else one after the other on ``vcan0``. Logs, captures
 and both processes' output go to ``$PENDULUM_HIL_RESULTS/socketcan`` (the VM's writable share) or to pytest's
 temporary directory.
 """
@@ -110,29 +111,7 @@ def loop_runs(can_channels: list[str], results_dir: Path) -> dict:
 
     t0 = time.time()
     parallel = len(can_channels) >= 3
-    if len(can_channels) >= 4:
-        # The swing-up's first controller starts with the others and waits in IDLE on vcan3; its rig starts
-        # once the restarts scenario is over (its new controller's start-up cannot overlap anything either)
-        up_hf, go_hf, up_rs, go_rs, up_su, go_su = (threading.Event() for _ in range(6))
-        with ThreadPoolExecutor(max_workers=3) as pool:
-            hil_first = pool.submit(run_hil_first, can_channels[1], results_dir / "hil-first", up=up_hf, go=go_hf)
-            restarts = pool.submit(run_restarts, can_channels[2], results_dir / "restarts", up=up_rs, go=go_rs)
-            swing = pool.submit(run_swing_up, can_channels[3], results_dir / "swing-up", up=up_su, go=go_su)
-            try:
-                try:
-                    try:
-                        runs = {"rig-first": run_rig_first(can_channels[0], results_dir / "rig-first",
-                                                           after=(up_hf, up_rs, up_su))}
-                    finally:
-                        go_hf.set()
-                    runs["hil-first"] = hil_first.result()
-                finally:
-                    go_rs.set()
-                runs["restarts"] = restarts.result()
-            finally:
-                go_su.set()
-            runs["swing-up"] = swing.result()
-    elif parallel:
+    if parallel:
         # Two balancing loops at once starve each other on the VM's two CPUs; the controllers' start-ups
         # (imports: 50-60 s each in the VM) are what overlaps. The hil-first and the restarts controllers
         # start at once on vcan1 and vcan2 and wait in IDLE; the rig-first scenario's balance window opens
@@ -152,7 +131,10 @@ def loop_runs(can_channels: list[str], results_dir: Path) -> dict:
             finally:
                 go_rs.set()
             runs["restarts"] = restarts.result()
-        runs["swing-up"] = run_swing_up(can_channels[0], results_dir / "swing-up")
+        # the swing-up's two controller start-ups overlap nothing: a fourth start-up beside the three above
+        # took them past HIL_START_TIMEOUT_S on a busy host, and the second comes after a SIGINT mid-swing
+        runs["swing-up"] = run_swing_up(can_channels[3] if len(can_channels) > 3 else can_channels[0],
+                                        results_dir / "swing-up")
     else:
         runs = {"rig-first": run_rig_first(can_channels[0], results_dir / "rig-first"),
                 "hil-first": run_hil_first(can_channels[0], results_dir / "hil-first"),
@@ -169,8 +151,9 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
     from socketcan_harness import timing_summary
 
     terminalreporter.section("socketcan scenarios")
-    mode = f"overlapped on {', '.join(_RUNS['_channels'])}" if _RUNS["_parallel"] else "one after the other on vcan0"
-    terminalreporter.write_line(f"the four scenarios {mode}: {_RUNS['_wall']:.1f} s")
+    mode = f"the first three overlapped on {', '.join(_RUNS['_channels'][:3])}, then the swing-up on " \
+        f"{_RUNS['_channels'][-1]}" if _RUNS["_parallel"] else "one after the other on vcan0"
+    terminalreporter.write_line(f"the four scenarios, {mode}: {_RUNS['_wall']:.1f} s")
     for name in ("rig-first", "hil-first", "restarts", "swing-up"):
         run = _RUNS.get(name)
         if run is not None:

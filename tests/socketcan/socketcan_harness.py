@@ -839,6 +839,8 @@ def swing_up_summary(run: LoopRun, cmds: Sequence[Frame]) -> list[str]:
             parts.append(f"new controller swung up in {ev['balanced'] - driven.t:.1f} s (first driven command to "
                          f"{UPRIGHT_HOLD_S:g} s within {math.degrees(UPRIGHT_RAD):.0f} deg of upright)")
         parts.append(f"new controller started to balanced {ev['balanced'] - ev['hil2_started']:.1f} s")
+    if "scenario_seconds" in ev:
+        parts.append(f"scenario {ev['scenario_seconds']:.0f} s")
     return parts
 
 
