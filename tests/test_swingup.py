@@ -95,7 +95,12 @@ def test_the_guard_brakes_a_cart_running_outwards():
     tune = SwingTuning(a_max=5.0, k=6.0, k_x=6.0, k_v=3.0, x_guard=0.25, e0_margin=0.02)
     assert wanted_acceleration(CP, tune, math.pi, 0.0, 0.2, 1.5) == -5.0  # needs 0.225 m to stop: brake
     assert wanted_acceleration(CP, tune, math.pi, 0.0, -0.2, -1.5) == 5.0
-    assert abs(wanted_acceleration(CP, tune, math.pi, 0.0, 0.0, 0.1)) < 5.0  # inside: the law acts
+    # inside: the law acts, as it would on an endless track (here the first push from rest, at a_max)
+    endless = SwingTuning(a_max=5.0, k=6.0, k_x=6.0, k_v=3.0, x_guard=1e9, e0_margin=0.02)
+    assert wanted_acceleration(CP, tune, math.pi, 0.0, 0.0, 0.1) == wanted_acceleration(CP, endless, math.pi, 0.0,
+                                                                                         0.0, 0.1)
+    assert wanted_acceleration(CP, tune, math.pi, 0.0, 0.0, -0.1) == wanted_acceleration(CP, endless, math.pi, 0.0,
+                                                                                          0.0, -0.1)
 
 
 @pytest.mark.parametrize("state", [(math.pi - 0.4, 2.0, 0.3), (0.3, -1.0, -0.4), (2.0, 4.0, 0.8)])

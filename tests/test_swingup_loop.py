@@ -240,3 +240,13 @@ def test_hil_run_swing_up_stopped_mid_swing_leaves_0_v_and_disable_on_the_bus() 
     su = summary["swing_up"]  # the run's summary carries the phases as hil sim's does
     assert su["start_s"] is not None and 0.0 <= su["start_s"] < 1.5
     assert su["balance_start_s"] is None and su["swing_up_time_s"] is None  # stopped mid-swing, never caught
+
+
+def test_a_pendulum_hanging_perfectly_still_gets_a_first_push_and_swings_up() -> None:
+    """Exactly at rest downwards every sample reads the same count and the observer's rate is exactly 0: the
+    energy law's direction sign(theta_dot cos theta) is 0 there, so the law must start the swing itself (a
+    real rig at rest, held by pivot friction, gives no motion to pump)."""
+    p = params_mod.preset("default")
+    r = run_sim(p, make_design(p, kind="voltage"), SimConfig(duration=10.0, theta0=math.pi, swing_up=True))
+    assert r.summary["balanced"], r.summary["outcome"]
+    assert r.summary["swing_up"]["swing_up_time_s"] < 5.0

@@ -87,7 +87,9 @@ def wanted_acceleration(cp: CartPole, tune: SwingTuning, theta: float, theta_dot
     e0 = tune.e0_margin * depth
     e = energy(cp, theta, theta_dot)
     s = theta_dot * math.cos(theta)
-    direction = 1.0 if s > 0 else (-1.0 if s < 0 else 0.0)
+    # at rest (s = 0: a still pendulum on a quantised encoder reads no motion at all) the law alone would
+    # never start: the pendulum gets its first push from one side
+    direction = -1.0 if s < 0 else 1.0
     pump = tune.a_max * max(-1.0, min(1.0, tune.k * (e - e0) / depth)) * direction
     a = pump - (tune.k_x * x + tune.k_v * x_dot)
     a = max(-tune.a_max, min(tune.a_max, a))
