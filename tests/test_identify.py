@@ -316,3 +316,26 @@ def test_the_intervals_widen_by_the_residuals_correlation():
     for i in range(1, e.size):
         ar[i] = 0.8 * ar[i - 1] + e[i]
     assert 2.6 < _inflation(ar, [e.size]) < 3.4
+
+
+def test_a_stop_signal_during_the_fit_ends_it_without_a_result(online, files):
+    from hil.ident.fit import FitInterruptedError, identify
+
+    rec = read_traces([files / "ident.log"])
+    with pytest.raises(FitInterruptedError):
+        identify(rec, params.load(str(files / "start.toml")), should_stop=lambda: True)
+
+
+def test_a_stop_signal_during_an_offline_fit_exits_0_and_writes_nothing(online, files, tmp_path, monkeypatch,
+                                                                        capsys):
+    import hil.cli.identify as cli
+
+    def signalled() -> list[str]:  # what install_stop_signals returns once SIGTERM has arrived
+        return ["SIGTERM"]
+
+    monkeypatch.setattr(cli, "install_stop_signals", signalled)
+    out = tmp_path / "rig.toml"
+    code = main(["identify", "--from", str(files / "ident.log"), "--params", str(files / "start.toml"), "-o", str(out)])
+    err = capsys.readouterr().err
+    assert code == 0 and "interrupted by SIGTERM during the fit" in err and "Traceback" not in err
+    assert not out.exists()

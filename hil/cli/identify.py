@@ -108,6 +108,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from hil.ident.record import check_usable, read_traces
 
     _check(args)
+    stop = install_stop_signals()  # from here on SIGINT/SIGTERM end the experiments or the fit cleanly
     start = params_from_args(args)
     truth = params_mod.load(args.sim_params, args.sim_set) if args.sim_params is not None else None
     compare = params_mod.load(args.compare) if args.compare is not None else truth
@@ -125,7 +126,6 @@ def cmd_identify(args: argparse.Namespace) -> int:
             limits["x_max"] = args.x_max
         safety = Safety.from_params(start, **limits)
         segments = plan(start, safety, decay=args.decay, amplitudes=args.amplitudes)
-        stop = install_stop_signals()
         progress = Progress(sys.stderr, enabled=False if args.quiet else None)
         if truth is not None:
             session = run_lockstep(truth, start, safety, rate=args.rate, should_stop=lambda: bool(stop),
@@ -151,7 +151,12 @@ def cmd_identify(args: argparse.Namespace) -> int:
     import time
 
     t0 = time.perf_counter()
-    fit, windows = fit_mod.identify(record, start)
+    try:
+        fit, windows = fit_mod.identify(record, start, should_stop=lambda: bool(stop))
+    except fit_mod.FitInterruptedError:
+        print(f"hil identify: interrupted by {stop[0]} during the fit; nothing written (experiments, if any, "
+              "had ended at 0 V, disabled)", file=sys.stderr)
+        return EXIT_OK
     identified = fit_mod.to_params(start, fit.values)
     validation = fit_mod.validate(identified, windows)
     extra["fit_run"] = {"wall_seconds": time.perf_counter() - t0, "model_evaluations": fit.evaluations,

@@ -61,6 +61,10 @@ CURRENT_MIN_SPEED = 0.02  # m/s: a status sample counts for the back-EMF when th
 MAX_LAG = 200  # residual autocorrelation summed up to this lag (samples) for the intervals' inflation
 
 
+class FitInterruptedError(Exception):
+    """The fit was asked to stop (SIGINT/SIGTERM) before it finished: no result."""
+
+
 @dataclass
 class Window:
     """One stretch to simulate: initial state (theta from upright [rad], rates, x [m]), the voltage in
@@ -452,8 +456,9 @@ def _std(res: Any, n_params: int) -> np.ndarray:
     return np.sqrt(np.clip(np.diag(cov), 0.0, None))[:n_params]
 
 
-def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
-    """Fit the rig's combinations to ``rec``; START gives the calibration, the split and the first guess."""
+def identify(rec: Record, start: RigParams, *, should_stop: Any = lambda: False) -> tuple[Fit, list[Window]]:
+    """Fit the rig's combinations to ``rec``; START gives the calibration, the split and the first guess.
+    ``should_stop()`` is asked before every model evaluation: True raises :class:`FitInterruptedError`."""
     ws = windows(rec, start)
     sx, sth = sigmas(start)
     g = start.cartpole.g
@@ -478,6 +483,8 @@ def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
         l_min = start.cartpole.l * 1.0001
 
         def pend_res(vec: np.ndarray) -> np.ndarray:
+            if should_stop():
+                raise FitInterruptedError("stopped during the fit of the pendulum")
             p = to_params(start, {**fit.values, **dict(zip(pn, vec[:3]))})
             th0, w0, x0_, v0 = w.y0
             _, th = simulate(p, w, (th0 + vec[3], w0 + vec[4], x0_, v0))
@@ -520,6 +527,8 @@ def identify(rec: Record, start: RigParams) -> tuple[Fit, list[Window]]:
     nw = len(cart_ws)
 
     def cart_res(vec: np.ndarray) -> np.ndarray:
+        if should_stop():
+            raise FitInterruptedError("stopped during the fit of the cart")
         p = to_params(start, {**fit.values, **cart_values(vec)})
         out = []
         for k, w in enumerate(cart_ws):  # each window's cart and swing speed at its start are unknowns too
