@@ -15,10 +15,13 @@ from hil import params
 from hil.control.swingup import (
     SwingObserver,
     SwingTuning,
+    TargetSearch,
     energy,
     energy_rate,
     hanging_energy,
+    natural_frequency,
     pivot_inertia,
+    track_a_max,
     voltage_for,
     wanted_acceleration,
 )
@@ -142,3 +145,34 @@ def test_the_observer_rates_are_quantisation_noise_at_rest():
         obs.update(*quantised(math.pi - 0.2 + 1e-4 * rng.standard_normal(), 0.1, p))
         rates.append(obs.theta_dot)
     assert np.std(rates[500:]) < 0.1  # rad/s: the energy error this gives is below 1 % of 2 m g l
+
+
+def test_the_track_holds_the_pumping_whose_cart_excursion_at_the_pendulums_frequency_fits_the_guard():
+    long_pendulum = params.load("default", ["cartpole.l=0.8", "cartpole.J=0.0232533"]).cartpole
+    for cp in (CP, long_pendulum):
+        w = natural_frequency(cp)
+        assert w == pytest.approx(math.sqrt(cp.m * cp.g * cp.l / pivot_inertia(cp)))
+        a = track_a_max(cp, 0.2)
+        t = np.linspace(0.0, 20 * math.pi / w, 20001)
+        x = -a / w**2 * np.sin(w * t)  # the cart under a = a sin(w t), started at the centre moving as it must
+        assert np.max(np.abs(x)) == pytest.approx(0.2, rel=1e-6)
+    assert track_a_max(long_pendulum, 0.2) < 0.5 * track_a_max(CP, 0.2)  # the slow swing takes a gentle pump
+
+
+def test_the_target_search_halves_the_margin_after_a_pass_and_bisects_once_a_turn_fell_short():
+    search = TargetSearch(0.08)
+    assert search.turned_short() == 0.08  # still pumping up: no judgement before a pass over the top
+    assert search.passed_over() == pytest.approx(0.04)
+    assert search.passed_over() == pytest.approx(0.02)
+    assert search.turned_short() == pytest.approx(0.03)  # between the last too slow and too fast
+    assert search.passed_over() == pytest.approx(0.025)
+    assert search.too_slow == pytest.approx(0.02) and search.too_fast == pytest.approx(0.03)
+
+
+def test_the_guard_brakes_earlier_by_what_the_cart_runs_in_the_loops_lead():
+    ideal = SwingTuning(a_max=5.0, k=6.0, k_x=6.0, k_v=3.0, x_guard=0.25, e0_margin=0.02)
+    slow = SwingTuning(a_max=5.0, k=6.0, k_x=6.0, k_v=3.0, x_guard=0.25, e0_margin=0.02, lead=0.08)
+    # braking from 1 m/s takes 0.1 m: from 0.14 m it stops inside the 0.25 m guard, unless it first runs on
+    # 8 cm for an 80 ms lead
+    assert abs(wanted_acceleration(CP, ideal, math.pi, 0.0, 0.14, 1.0)) < 5.0
+    assert wanted_acceleration(CP, slow, math.pi, 0.0, 0.14, 1.0) == -5.0
