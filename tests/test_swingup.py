@@ -179,5 +179,6 @@ def test_the_guard_brakes_earlier_by_what_the_cart_runs_in_the_loops_lead():
     slow = SwingTuning(a_max=5.0, k=6.0, k_x=6.0, k_v=3.0, x_guard=0.25, e0_margin=0.02, lead=0.08)
     # braking from 1 m/s takes 0.1 m: from 0.14 m it stops inside the 0.25 m guard, unless it first runs on
     # 8 cm for an 80 ms lead
-    assert abs(wanted_acceleration(CP, ideal, math.pi, 0.0, 0.14, 1.0)) < 5.0
-    assert wanted_acceleration(CP, slow, math.pi, 0.0, 0.14, 1.0) == -5.0
+    # (the pendulum swinging so that the law pumps outwards: without the guard the cart would speed up)
+    assert wanted_acceleration(CP, ideal, math.pi, 0.5, 0.14, 1.0) > 0.0
+    assert wanted_acceleration(CP, slow, math.pi, 0.5, 0.14, 1.0) == -5.0
