@@ -29,6 +29,7 @@ from hil.cli.args import (
     trace_suffixes,
 )
 from hil.errors import HilError
+from hil.ident.experiments import DECAY_S
 
 
 def register(sub: Any) -> argparse.ArgumentParser:
@@ -51,7 +52,8 @@ def register(sub: Any) -> argparse.ArgumentParser:
     s.add_argument("--x-max", type=positive, default=None,
                    help="soft travel limit [m] (default: the smaller of 0.25 and limits.x_max)")
     s.add_argument("--t-max", type=positive, default=60.0, help="time limit of the experiments [s] (default 60)")
-    s.add_argument("--decay", type=number_in(3.0, 60.0, " s"), default=8.0, help="free decay to record [s]")
+    s.add_argument("--decay", type=number_in(3.0, 60.0, " s"), default=DECAY_S,
+                   help=f"free decay to record [s] (default {DECAY_S:g}: the pivot's viscous and dry friction apart)")
     s.add_argument("--amplitudes", type=_amplitudes, default=(1.5, 3.0, 4.5), metavar="V,V,...",
                    help="voltage step amplitudes, each run both ways (default 1.5,3,4.5; at most --v-max)")
     s.add_argument("--trace", metavar="FILE", help="write the experiments' frames (.log, .blf, ...; --from reads it)")

@@ -72,8 +72,15 @@ def pendulum_frequency(p: RigParams) -> float:
     return math.sqrt(cp.m * cp.g * cp.l / (cp.J + cp.m * cp.l**2))
 
 
+# the free decay [s]: long enough for the swing's amplitude to fall by more than half, so that the decay's
+# shape (viscous: in proportion to the amplitude; dry: by a constant step a swing) tells the pivot's two
+# frictions apart. 8 s left them trading off (-28 % / +81 % on docs/identify.md's hidden rig), 20 s gives
+# +0.1 % / -0.6 % and keeps the experiments at 52 s of rig time (the issue asks <= 60 s)
+DECAY_S = 20.0
+
+
 def plan(p: RigParams, safety: Safety, *, amplitudes: tuple[float, ...] = (1.5, 3.0, 4.5), step_on: float = 0.4,
-         step_off: float = 0.5, ramp_rate: float = 1.0, decay: float = 8.0, seed: int = 1) -> list[Segment]:
+         step_off: float = 0.5, ramp_rate: float = 1.0, decay: float = DECAY_S, seed: int = 1) -> list[Segment]:
     """The experiments for a rig expected to be like ``p`` (its pendulum frequency), within ``safety``."""
     v = safety.v_max
     segs: list[Segment] = []
