@@ -145,7 +145,7 @@ class Limits:
     x_max: float = 0.30
     catch_angle: float = 0.3
     stale_time: float = 0.02
-    hold_force: float = 1.0  # [N] the most a resting cart's dry friction is trusted to hold (stuck-encoder watch)
+    hold_force: float = 1.5  # [N] the most a resting cart's dry friction is trusted to hold (stuck-encoder watch)
     # swing-up (docs/swing-up.md): the largest command [V] (at most driver.v_limit), the longest swing [s],
     # the cart's travel [m] (at most x_max), the energy overshoot [fraction of 2 m g l above upright]
     swing_voltage: float = 6.0

@@ -96,8 +96,16 @@ def test_a_design_told_the_rig_is_frictionless_balances_a_cart_held_by_friction_
     assert r["error"] is None and r["balanced"] and r["fault_count"] == 0
 
 
-def test_a_design_that_under_estimates_the_friction_twice_over_stops_on_its_hold_force():
+def test_a_design_that_under_estimates_the_friction_twice_over_still_balances():
+    """The rig's 1.3 N stiction is inside limits.hold_force (1.5 N): the watch trusts friction to hold that."""
     r = run_one(specs_of([row_named("design 0.5 N, rig 1 N")], duration=10.0)[0])
+    assert r["error"] is None and r["balanced"] and r["fault_count"] == 0
+
+
+def test_a_rig_that_holds_the_cart_harder_than_the_watch_trusts_stops_on_the_hold_force():
+    """2.6 N of stiction against a design told 0.5 N: pushed past 1.5 N with no count is a frozen encoder to
+    the watch (it cannot tell the two apart; docs/rig.md says what to set)."""
+    r = run_one(specs_of([row_named("design 0.5 N, rig 2 N")], duration=10.0)[0])
     assert r["error"] is None and not r["balanced"] and "hold" in r["first_fault"]
 
 

@@ -72,6 +72,7 @@ ROWS: tuple[Row, ...] = (
       for f in (0.0, 0.1, 0.5, 1.0, 2.0)),
     Row("design 0.5 N, rig 0.25 N (stiction 1.3x)", "friction mismatch", coulomb(0.25), set_=coulomb(0.5)),
     Row("design 0.5 N, rig 1 N (stiction 1.3x)", "friction mismatch", coulomb(1.0), set_=coulomb(0.5)),
+    Row("design 0.5 N, rig 2 N (stiction 1.3x)", "friction mismatch", coulomb(2.0), set_=coulomb(0.5)),
     Row("design frictionless, rig 0.5 N (stiction 0.65 N)", "friction mismatch", coulomb(0.5)),
     Row("pivot: Bp 0.0024 N m s/rad, dry 0.5 mN m", "pivot friction", set_=PIVOT),
     *(Row(f"current limit {a:g} A", "amplifier", set_=(f"driver.current_limit={a!r}",)) for a in (4.0, 3.0, 2.0)),
