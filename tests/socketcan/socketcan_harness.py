@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+import pytest
 
 from hil import params as params_mod
 from hil.node.rig_io import calibrate
@@ -353,6 +354,10 @@ class LoopRun:
     def decoded(self, kind: str) -> list[tuple[Frame, Any]]:
         """(frame, record) of one DBC message's loop frames."""
         return [(f, f.record()) for f in self.frames_of(kind)]
+
+    def decoded_between(self, kind: str, t0: float, t1: float) -> list[tuple[Frame, Any]]:
+        """(frame, record) of one DBC message's loop frames with t0 < t < t1."""
+        return [(f, rec) for f, rec in self.decoded(kind) if t0 < f.t < t1]
 
     def first(self, ids: frozenset[int]) -> Frame:
         """The first loop frame with one of ``ids``."""
@@ -889,3 +894,10 @@ def timing_summary(run: LoopRun) -> str:
     if run.hil_json:
         parts.append(f"hil deadline misses {run.hil_json.get('deadline_misses')}/{run.hil_json.get('cycles')}")
     return "; ".join(parts)
+
+
+def completed(run: LoopRun) -> LoopRun:
+    """The run, or a failure saying which step of the scenario did not happen."""
+    if run.failure:
+        pytest.fail(f"scenario step failed: {run.failure}\n{run.describe()}", pytrace=False)
+    return run

@@ -35,6 +35,7 @@ from socketcan_harness import (
     WATCHDOG_S,
     Frame,
     LoopRun,
+    completed,
 )
 
 from hil import params as params_mod
@@ -50,13 +51,6 @@ V_LIMIT = P.driver.v_limit
 VM_SLACK_S = 0.5
 RIG_FILTER_IDS = frozenset({IDS["MotorCommand"], IDS["HeartbeatHil"]})
 STATUS_PERIOD_S = 0.010  # the DBC's DriverStatus cycle time
-
-
-def completed(run: LoopRun) -> LoopRun:
-    """The run, or a failure saying which step of the scenario did not happen."""
-    if run.failure:
-        pytest.fail(f"scenario step failed: {run.failure}\n{run.describe()}", pytrace=False)
-    return run
 
 
 @pytest.fixture(params=["rig-first", "hil-first"])

@@ -20,8 +20,8 @@ from socketcan_harness import (
     RIG_IDS,
     STALE_TIME_S,
     WATCHDOG_S,
-    Frame,
     LoopRun,
+    completed,
 )
 
 from hil import params as params_mod
@@ -39,25 +39,18 @@ PERIOD_S = 1.0 / RATE_HZ
 @pytest.fixture
 def restarts(loop_runs: dict) -> LoopRun:
     """The restarts scenario, or a failure naming the step that did not happen."""
-    run = loop_runs["restarts"]
-    if run.failure:
-        pytest.fail(f"scenario step failed: {run.failure}\n{run.describe()}", pytrace=False)
-    return run
+    return completed(loop_runs["restarts"])
 
-
-def decoded_between(run: LoopRun, kind: str, t0: float, t1: float) -> list[tuple[Frame, object]]:
-    """(frame, record) of one DBC message's loop frames with t0 < t < t1."""
-    return [(f, rec) for f, rec in run.decoded(kind) if t0 < f.t < t1]
 
 
 def states_between(run: LoopRun, t0: float, t1: float) -> list[NodeState]:
     """The controller's heartbeat states with t0 < t < t1."""
-    return [rec.state for _, rec in decoded_between(run, "HeartbeatHil", t0, t1)]
+    return [rec.state for _, rec in run.decoded_between("HeartbeatHil", t0, t1)]
 
 
 def active_span(run: LoopRun, t0: float, t1: float) -> tuple[float, float]:
     """(first, last) ACTIVE heartbeat in (t0, t1), asserting nothing but ACTIVE in between."""
-    hb = decoded_between(run, "HeartbeatHil", t0, t1)
+    hb = run.decoded_between("HeartbeatHil", t0, t1)
     active = [f.t for f, rec in hb if rec.state == NodeState.ACTIVE]
     assert active, "the controller never reported ACTIVE"
     others = [rec.state.name for f, rec in hb if active[0] <= f.t <= active[-1] and rec.state != NodeState.ACTIVE]
@@ -67,9 +60,9 @@ def active_span(run: LoopRun, t0: float, t1: float) -> tuple[float, float]:
 
 def assert_balanced(run: LoopRun, t0: float, t1: float) -> None:
     """From t0 to t1: the driver enabled and healthy, the pendulum near upright, the cart on the track."""
-    status = [rec for _, rec in decoded_between(run, "DriverStatus", t0 + 0.2, t1)]
+    status = [rec for _, rec in run.decoded_between("DriverStatus", t0 + 0.2, t1)]
     assert status and all(s.enabled and not s.watchdog_tripped and not s.fault_latched for s in status)
-    samples = [calibrate(P.encoders, rec) for _, rec in decoded_between(run, "EncoderSample", t0 + 1.0, t1)]
+    samples = [calibrate(P.encoders, rec) for _, rec in run.decoded_between("EncoderSample", t0 + 1.0, t1)]
     assert samples, "no encoder samples while balancing"
     assert max(abs(th) for th, _ in samples) < 0.05
     assert max(abs(x) for _, x in samples) < 0.15
@@ -87,7 +80,7 @@ def test_the_controller_stops_when_the_rig_goes_and_catches_again_when_a_new_rig
     assert waiting[1] - waiting[0] > 1.0, "the rig stayed away for a while"
     states = states_between(run, *waiting)
     assert states and set(states) == {NodeState.FAULT}, "without encoder data the controller stays stopped"
-    cmds = [rec for _, rec in decoded_between(run, "MotorCommand", *waiting)]
+    cmds = [rec for _, rec in run.decoded_between("MotorCommand", *waiting)]
     assert len(cmds) >= 3 and all(not c.enable and c.voltage == 0 for c in cmds), "and keeps commanding 0 V"
     t0, t1 = active_span(run, first_new, ev["kill_hil"])
     assert t0 - first_new < 10.0, f"caught again {t0 - first_new:.1f} s after the new rig's first sample"
@@ -104,10 +97,10 @@ def test_a_new_controller_takes_over_after_the_old_one_was_killed(restarts: Loop
     controller re-arms the driver with its first commands, catches and balances."""
     run, ev = restarts, restarts.events
     old_cmds = [f for f in run.frames_of("MotorCommand") if f.t < ev["hil2_started"]]
-    new_cmds = decoded_between(run, "MotorCommand", ev["hil2_started"], float("inf"))
+    new_cmds = run.decoded_between("MotorCommand", ev["hil2_started"], float("inf"))
     last_old = old_cmds[-1].t
     assert last_old <= ev["kill_hil"] + VM_SLACK_S
-    status = decoded_between(run, "DriverStatus", last_old, float("inf"))
+    status = run.decoded_between("DriverStatus", last_old, float("inf"))
     trip_f = next(f for f, rec in status if rec.watchdog_tripped)
     assert WATCHDOG_S - 0.02 <= trip_f.t - last_old <= 10 * WATCHDOG_S
     first_new_cmd, first = new_cmds[0]
@@ -145,7 +138,7 @@ def test_the_interface_going_down_stops_the_controller_and_the_rig_cuts_the_moto
     assert "Network is down" in report["reason"], report["reason"]
     assert ev["hil2_exited"] - ev["link_down"] < 3 * PERIOD_S + 10 * VM_SLACK_S, "it stopped within a few cycles"
     assert not [f for f in run.loop_frames if ev["link_down"] < f.t < ev["link_up"]], "the bus was down"
-    back = decoded_between(run, "DriverStatus", ev["link_up"], float("inf"))
+    back = run.decoded_between("DriverStatus", ev["link_up"], float("inf"))
     assert back, "the rig spoke again once the interface was up"
     assert all(s.watchdog_tripped and not s.enabled and s.applied_voltage == 0 for _, s in back), \
         "0 V and WatchdogTripped: the motor was cut while nobody could reach the rig"

@@ -18,8 +18,8 @@ from socketcan_harness import (
     SWING_VOLTS_V,
     UPRIGHT_HOLD_S,
     UPRIGHT_RAD,
-    Frame,
     LoopRun,
+    completed,
     first_driven_command,
     pendulum_angle,
     stop_command_after,
@@ -33,15 +33,8 @@ pytestmark = pytest.mark.socketcan
 @pytest.fixture
 def swing_up(loop_runs: dict) -> LoopRun:
     """The swing-up scenario, or a failure naming the step that did not happen."""
-    run = loop_runs["swing-up"]
-    if run.failure:
-        pytest.fail(f"scenario step failed: {run.failure}\n{run.describe()}", pytrace=False)
-    return run
+    return completed(loop_runs["swing-up"])
 
-
-def between(run: LoopRun, kind: str, t0: float, t1: float) -> list[tuple[Frame, object]]:
-    """(frame, record) of one DBC message's loop frames with t0 < t < t1."""
-    return [(f, rec) for f, rec in run.decoded(kind) if t0 < f.t < t1]
 
 
 def test_the_controller_drives_the_hanging_pendulum_with_the_motor_enabled(swing_up: LoopRun) -> None:
@@ -49,13 +42,13 @@ def test_the_controller_drives_the_hanging_pendulum_with_the_motor_enabled(swing
     the controller's heartbeat ACTIVE, and the pendulum's samples far from upright (swinging, not balancing)."""
     ev = swing_up.events
     t0, t1 = ev["rig_started"], ev["sigint"]
-    driven = [rec for _, rec in between(swing_up, "MotorCommand", t0, t1) if rec.enable]
+    driven = [rec for _, rec in swing_up.decoded_between("MotorCommand", t0, t1) if rec.enable]
     assert driven and max(abs(rec.voltage) for rec in driven) > 2 * SWING_VOLTS_V
-    status = [rec for _, rec in between(swing_up, "DriverStatus", ev["swinging"] - 0.1, t1)]
+    status = [rec for _, rec in swing_up.decoded_between("DriverStatus", ev["swinging"] - 0.1, t1)]
     assert any(s.enabled and abs(s.applied_voltage) > SWING_VOLTS_V for s in status)
-    states = {rec.state for _, rec in between(swing_up, "HeartbeatHil", ev["swinging"], t1)}
+    states = {rec.state for _, rec in swing_up.decoded_between("HeartbeatHil", ev["swinging"], t1)}
     assert NodeState.ACTIVE in states
-    angles = [abs(pendulum_angle(rec)) for _, rec in between(swing_up, "EncoderSample", t0, t1)]
+    angles = [abs(pendulum_angle(rec)) for _, rec in swing_up.decoded_between("EncoderSample", t0, t1)]
     assert min(angles) > SWING_FAR_RAD  # never near upright: it was stopped mid-swing
 
 
@@ -65,9 +58,9 @@ def test_sigint_mid_swing_puts_0_v_and_enable_0_on_the_bus_and_exits_0(swing_up:
     assert off is not None and off.t < ev["hil_exited"] + 0.1, "no 0 V, Enable=0 command after the SIGINT"
     assert swing_up.hil_rc == 0, swing_up.hil_stderr[-2000:]
     # nothing drives the motor again until the new controller is started
-    later = [rec for _, rec in between(swing_up, "MotorCommand", off.t, ev["hil2_started"]) if rec.enable]
+    later = [rec for _, rec in swing_up.decoded_between("MotorCommand", off.t, ev["hil2_started"]) if rec.enable]
     assert not later
-    status = [rec for _, rec in between(swing_up, "DriverStatus", off.t + 0.5, ev["hil2_started"])]
+    status = [rec for _, rec in swing_up.decoded_between("DriverStatus", off.t + 0.5, ev["hil2_started"])]
     assert status and not any(s.enabled for s in status)
 
 
@@ -80,10 +73,10 @@ def test_a_new_controller_swings_the_pendulum_up_and_balances_it(swing_up: LoopR
     assert driven is not None
     assert ev["balanced"] - ev["hil2_started"] < SWING_UP_TIMEOUT_S
     t0, t1 = ev["balanced"], ev["balanced"] + UPRIGHT_HOLD_S
-    angles = [abs(pendulum_angle(rec)) for _, rec in between(swing_up, "EncoderSample", t0, t1)]
+    angles = [abs(pendulum_angle(rec)) for _, rec in swing_up.decoded_between("EncoderSample", t0, t1)]
     assert len(angles) > UPRIGHT_HOLD_S * 10 and max(angles) < UPRIGHT_RAD
     assert math.degrees(UPRIGHT_RAD) < 5  # "within a few degrees"
-    status = [rec for _, rec in between(swing_up, "DriverStatus", t0, t1)]
+    status = [rec for _, rec in swing_up.decoded_between("DriverStatus", t0, t1)]
     assert status and all(s.enabled and not s.watchdog_tripped and not s.fault_latched for s in status)
-    states = {rec.state for _, rec in between(swing_up, "HeartbeatHil", t0, t1)}
+    states = {rec.state for _, rec in swing_up.decoded_between("HeartbeatHil", t0, t1)}
     assert states == {NodeState.ACTIVE}
