@@ -112,10 +112,22 @@ def _hil(*argv: str) -> list[str]:
 NO_RIG = ("run", "-i", "virtual", "-c", "no-rig-here", "--ignore-config", "--rate", "200", "--no-tuning")
 
 
+_TERMINALS: list[int] = []  # the pseudo-terminals' master ends, open until the test's process is done
+
+
+@pytest.fixture(autouse=True)
+def _close_terminals():
+    yield
+    while _TERMINALS:
+        os.close(_TERMINALS.pop())
+
+
 def _on_a_terminal(argv: list[str], *, until: str | None = None, timeout: float = 60) -> tuple[subprocess.Popen, str]:
     """Start ``argv`` with stderr on a pseudo-terminal; read it until ``until`` appears (or the process
-    ends); returns the process and what stderr said."""
+    ends); returns the process and what stderr said. The terminal stays open until the test ends (closing
+    it under a running process is a hang-up: its next line to stderr fails)."""
     master, slave = os.openpty()
+    _TERMINALS.append(master)
     p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=slave, text=True, cwd=REPO, env=_env())
     os.close(slave)
     said = ""
@@ -132,7 +144,6 @@ def _on_a_terminal(argv: list[str], *, until: str | None = None, timeout: float 
             said += chunk
         elif p.poll() is not None:
             break
-    os.close(master)
     return p, said
 
 
@@ -158,10 +169,25 @@ def test_hil_run_waits_for_the_rig_visibly_on_a_terminal_and_an_interrupt_says_s
     assert line in said
     p.send_signal(signal.SIGINT)
     out, _ = p.communicate(timeout=30)
-    assert p.returncode == 0
+    assert p.returncode == 0, out  # the summary says why it was not a clean stop
     lines = dict(row.split(None, 1) for row in out.splitlines())
     assert lines["reason"] == "SIGINT" and lines["interrupted_by"] == "SIGINT"
     assert lines["outcome"].startswith("interrupted by SIGINT after ")
+
+
+def test_a_terminal_that_goes_away_ends_the_waiting_lines_not_the_run():
+    """The user's terminal closes (an ssh session drops) while hil run waits: its next status line fails
+    with EIO, and the run carries on; SIGINT then stops it as always (exit 0, the summary on stdout)."""
+    line = "waiting for the rig on virtual/no-rig-here (no EncoderSample yet)..."
+    p, said = _on_a_terminal(_hil(*NO_RIG), until=line)
+    assert line in said
+    os.close(_TERMINALS.pop())  # hang up: the next "still waiting" line (5 s after the first) cannot be written
+    time.sleep(6.0)
+    assert p.poll() is None, "hil run ended when its terminal went away"
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=30)
+    assert p.returncode == 0, out
+    assert dict(row.split(None, 1) for row in out.splitlines())["interrupted_by"] == "SIGINT"
 
 
 def test_hil_run_waits_silently_with_quiet_or_when_stderr_is_no_terminal():

@@ -118,7 +118,13 @@ class WaitingLine:
             self.next = t + self.every
 
     def _say(self, line: str) -> None:
-        print(f"hil run: {line}", file=self.stream, flush=True)
+        """One status line; a terminal that has gone away (EIO, a closed pipe) ends the lines, not the run."""
+        if self.stream is None:
+            return
+        try:
+            print(f"hil run: {line}", file=self.stream, flush=True)
+        except (OSError, ValueError):
+            self.stream = None
 
 
 def bus_name(bus: BusOptions) -> str:

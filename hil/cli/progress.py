@@ -9,6 +9,7 @@ bench`` and the robustness sweep.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import threading
@@ -66,6 +67,7 @@ class Progress:
         self.t0 = clock()
         self.done, self.what = 0, ""
         self._lock = threading.Lock()
+        self._gone = False  # the stream failed (a terminal that went away): no more lines
         self._stop = threading.Event()
         self._ticker: threading.Thread | None = None
         if enabled:
@@ -92,12 +94,17 @@ class Progress:
 
     def _show(self) -> None:
         with self._lock:
+            if self._gone:
+                return
             text = self.line()
-            if self.tty:
-                self.stream.write("\r\x1b[2K" + text)
-            else:
-                self.stream.write(text + "\n")
-            self.stream.flush()
+            try:
+                if self.tty:
+                    self.stream.write("\r\x1b[2K" + text)
+                else:
+                    self.stream.write(text + "\n")
+                self.stream.flush()
+            except (OSError, ValueError):  # the terminal went away: the work goes on without its line
+                self._gone = True
 
     def _tick(self) -> None:
         while not self._stop.wait(self.every):
@@ -127,7 +134,7 @@ class Progress:
         self._stop.set()
         if self._ticker is not None:
             self._ticker.join(timeout=2.0)
-        if self.tty:
-            with self._lock:
+        if self.tty and not self._gone:
+            with self._lock, contextlib.suppress(OSError, ValueError):
                 self.stream.write("\n")
                 self.stream.flush()
