@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import subprocess
-import sys
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -12,7 +10,7 @@ from hypothesis import strategies as st
 from hil import params
 from hil.cli.params import UNITS, params_toml
 
-from .test_inputs import REPO, _env
+from .test_inputs import HIL, REPO, run
 
 
 @settings(max_examples=60, deadline=None)
@@ -50,14 +48,7 @@ def test_every_key_of_every_section_is_printed_with_its_unit():
 
 
 def test_hil_params_prints_a_file_that_hil_takes_back(tmp_path):
-    out = subprocess.run(
-        [sys.executable, "-m", "hil.cli", "params", "seed-001", "--set", "cartpole.b=0"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=REPO,
-        env=_env(),
-    )
+    out = run((*HIL, "params", "seed-001", "--set", "cartpole.b=0"), REPO)
     assert out.returncode == 0, out.stderr
     (tmp_path / "rig.toml").write_text(out.stdout)
     assert params.load(str(tmp_path / "rig.toml")) == params.load("seed-001", ["cartpole.b=0"])

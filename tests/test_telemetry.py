@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -19,7 +17,7 @@ from hil.control.controller import Mode
 from hil.node.telemetry import COLUMNS, FLUSH_PERIOD_S, LogHistogram, Telemetry, read_csv
 
 from .conftest import cached_design
-from .test_inputs import REPO, _env
+from .test_inputs import HIL, REPO, run
 
 P = params.load("default")
 
@@ -94,14 +92,7 @@ def test_a_streamed_sim_file_holds_every_cycle_with_the_truth_and_hil_plot_draws
     assert data["t"].size == res.timing.cycles == 2000 and len(res.node.telemetry.rows) == 500
     assert np.allclose(data["theta_true"][-500:], res.node.telemetry.array()["theta_true"], rtol=1e-8, atol=1e-12)
     png = tmp_path / "run.png"
-    out = subprocess.run(
-        [sys.executable, "-m", "hil.cli", "plot", str(path), "-o", str(png)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=REPO,
-        env=_env(),
-    )
+    out = run((*HIL, "plot", str(path), "-o", str(png)), REPO, timeout=120)
     assert out.returncode == 0, out.stderr
     assert png.stat().st_size > 10_000
 
