@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.control.controller import Mode
-from hil.control.swingup import pivot_inertia
+from hil.control.swingup import energy_fraction as swing_energy_fraction
 from hil.errors import HilError
 from hil.params import CartPole
 
@@ -27,9 +27,10 @@ def phase_spans(t: np.ndarray, mode: np.ndarray, which: Mode) -> list[tuple[floa
 
 
 def energy_fraction(cp: CartPole, theta: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
-    """The pendulum's energy relative to upright at rest, over 2 m g l: 0 upright, -1 hanging at rest."""
-    e = 0.5 * pivot_inertia(cp) * theta_dot**2 + cp.m * cp.g * cp.l * (np.cos(theta) - 1.0)
-    return e / (2.0 * cp.m * cp.g * cp.l)
+    """The pendulum's energy relative to upright at rest, over 2 m g l, row by row: 0 upright, -1 hanging at
+    rest (:func:`hil.control.swingup.energy_fraction`, the swing-up's own formula)."""
+    return np.fromiter((swing_energy_fraction(cp, th, w) for th, w in zip(theta.tolist(), theta_dot.tolist())),
+                       float, count=theta.size)
 
 
 def plot_run(data: dict[str, np.ndarray], path: str | Path, *, title: str = "",

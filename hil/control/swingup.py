@@ -38,6 +38,11 @@ def energy(cp: CartPole, theta: float, theta_dot: float) -> float:
     return 0.5 * pivot_inertia(cp) * theta_dot**2 + cp.m * cp.g * cp.l * (math.cos(theta) - 1.0)
 
 
+def energy_fraction(cp: CartPole, theta: float, theta_dot: float) -> float:
+    """E above upright as a fraction of 2 m g l (0 upright at rest, -1 hanging at rest)."""
+    return energy(cp, theta, theta_dot) / (2.0 * cp.m * cp.g * cp.l)
+
+
 def energy_rate(cp: CartPole, theta: float, theta_dot: float, a: float) -> float:
     """dE/dt [W] when the cart accelerates at a [m/s^2]: -m l a theta_dot cos theta."""
     return -cp.m * cp.l * a * theta_dot * math.cos(theta)
@@ -265,5 +270,4 @@ class SwingUp:
 
     def energy_fraction(self, theta: float, theta_dot: float) -> float:
         """E above upright as a fraction of 2 m g l (0 upright at rest, -1 hanging at rest)."""
-        cp = self.cartpole
-        return energy(cp, theta, theta_dot) / (2.0 * cp.m * cp.g * cp.l)
+        return energy_fraction(self.cartpole, theta, theta_dot)
