@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import importlib.util
 import os
 from pathlib import Path
 
@@ -16,6 +17,16 @@ from hil.control.design import make_design
 def cached_design(preset: str, kind: str = "voltage", rate: float = 1000.0):
     """The design of a preset (cached across tests)."""
     return make_design(params.load(preset), kind=kind, rate=rate)
+
+
+@functools.cache
+def vm_rig():
+    """tests/socketcan/vm_rig.py, the SocketCAN suite's slow rig (25 Hz, a 0.8 m pendulum; also read by
+    tools/run_socketcan_tests), as a module: its OVERRIDES, RATE_HZ, ..."""
+    spec = importlib.util.spec_from_file_location("vm_rig", Path(__file__).parent / "socketcan" / "vm_rig.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 @pytest.fixture

@@ -16,7 +16,7 @@ from hil.control.controller import Mode
 from hil.control.design import make_design
 from hil.protocol import EncoderSample, MotorCommand, default_codec
 
-from .conftest import cached_design
+from .conftest import cached_design, vm_rig
 
 P = params.load("default")
 
@@ -190,23 +190,12 @@ def test_a_loaded_slow_bus_delays_but_the_loop_still_holds():
     assert s["timing_model"]["bus_busy_fraction"] > 0.3 + 0.4  # the foreign share on top of ours
 
 
-def _vm_rig_overrides() -> tuple[str, ...]:
-    """The SocketCAN suite's slow rig (tests/socketcan/vm_rig.py): 25 Hz, a 0.8 m pendulum, 0.5 s timeouts."""
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location("vm_rig", Path(__file__).parent / "socketcan" / "vm_rig.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.OVERRIDES
-
-
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_a_slow_loop_at_rest_is_not_called_stuck(seed):
     """At 25 Hz one period's prediction spreads the cart's innovation over ~14 counts: two samples with the
     same counts while it moved 4 is noise, not a frozen encoder (this false fault stopped the SocketCAN
     suite's controller in CI within a second of the catch)."""
-    p = params.load("default", _vm_rig_overrides())
+    p = params.load("default", vm_rig().OVERRIDES)
     res = run_sim(p, make_design(p, rate=25.0), SimConfig(duration=20.0, theta0=0.0, x0=0.05, rate=25.0, seed=seed,
                                                          disturbance=0.002, hold="start", recover=True))
     s = res.summary

@@ -20,6 +20,8 @@ from hil.errors import ParamsError
 from hil.node.control_node import _NODE_STATE
 from hil.protocol import NodeState
 
+from .conftest import vm_rig
+
 HANGING = math.pi + 1e-3  # at rest downwards, a milliradian off
 
 
@@ -73,19 +75,15 @@ def vm_rig_swing(perturbation: float, *, catch_region: bool, sets: tuple[str, ..
     """The SocketCAN suite's slow rig (tests/socketcan/vm_rig.py: 25 Hz, a 0.8 m pendulum on 0.35 m of
     track), lock-step from hanging, with the design ``hil design`` freezes for it (its catch region) or
     without one."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent / "socketcan"))
-    from vm_rig import OVERRIDES, RATE_HZ
-
     from hil.app.catch_region import with_catch_region
 
-    p = params_mod.load("default", [*OVERRIDES, *sets])
-    d = make_design(p, kind="voltage", rate=RATE_HZ)
+    rig = vm_rig()
+    p = params_mod.load("default", [*rig.OVERRIDES, *sets])
+    d = make_design(p, kind="voltage", rate=rig.RATE_HZ)
     if catch_region:
         d = with_catch_region(p, d)
-    return run_sim(p, d, SimConfig(duration=duration, theta0=math.pi + perturbation, rate=RATE_HZ, swing_up=True))
+    return run_sim(p, d, SimConfig(duration=duration, theta0=math.pi + perturbation, rate=rig.RATE_HZ,
+                                   swing_up=True))
 
 
 @pytest.mark.parametrize(("perturbation", "catch_region"), [(1e-3, True), (-0.02, False), (0.05, True)])
@@ -97,6 +95,7 @@ def test_the_socketcan_suites_slow_rig_swings_up_at_25_hz_and_balances(perturbat
     s, su = r.summary, r.summary["swing_up"]
     assert s["balanced"], s["reason"]
     assert su["swing_up_time_s"] < 25.0
+    assert su["misses"] >= 1  # the first pass over the top came too fast to catch, and the target came down
     assert s["end_stop_impacts"] == 0 and s["max_abs_x_m"] < 0.35
     assert s["max_abs_voltage_v"] <= s["voltage_limit_v"] + 1e-9
 

@@ -112,8 +112,8 @@ def controller_outcome(ctl: Controller, t0: float) -> dict[str, Any]:
 
 def swing_summary(ctl: Controller, t0: float) -> dict[str, Any]:
     """The swing-up's phases, times from ``t0`` [s]: every swing-up start, each catch attempt (time and
-    outcome: balancing, fell), the balance start, the swing-up time (first start to the last balance start)
-    and the peak |x| [m] while swinging."""
+    outcome: balancing, fell), the balance start, the swing-up time (first start to the last balance start),
+    the peak |x| [m] while swinging and the passes over the top that were not caught (``misses``)."""
     start = ctl.swing_start
     bal = ctl.balance_start if ctl.balance_start is not None and ctl.attempts else None
     return {"start_s": start - t0 if start is not None else None,
@@ -121,4 +121,5 @@ def swing_summary(ctl: Controller, t0: float) -> dict[str, Any]:
             "attempts": [{"t_s": a[0] - t0, "outcome": a[1]} for a in ctl.attempts],
             "balance_start_s": bal - t0 if bal is not None else None,
             "swing_up_time_s": bal - start if bal is not None and start is not None else None,
-            "peak_abs_x_m": ctl.swing_peak_x}
+            "peak_abs_x_m": ctl.swing_peak_x,
+            "misses": ctl.swing_misses}

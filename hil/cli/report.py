@@ -94,3 +94,4 @@ def print_swing_up(summary: dict[str, Any]) -> None:
     print(f"{'balance_start':22s} {at(su['balance_start_s'])}")
     print(f"{'swing_up_time':22s} {at(su['swing_up_time_s'])}")
     print(f"{'swing_up_peak_abs_x':22s} {su['peak_abs_x_m']:.3f} m")
+    print(f"{'swing_up_misses':22s} {su['misses']} (passes over the top not caught)")
