@@ -299,6 +299,20 @@ def test_an_identify_run_with_an_unknown_option_is_a_failed_row():
 
     row = run_one(RunSpec(index=0, kind="identify", options=(("nope", 1.0),)))
     assert "unknown option 'nope'" in row["error"]
+    row = run_one(RunSpec(index=0, kind="identify", options=(("decay", 100.0),)))
+    assert "option decay: expected 3..60 s" in row["error"]
+
+
+def test_the_identify_kinds_decay_option_sets_the_free_decay():
+    """``decay`` reaches the experiments: the rig time grows by what the decay does (the 8 s decay of the
+    first recovery study: rerun with options = { ..., decay = 8.0 })."""
+    from hil.sweep.execute import run_one
+    from hil.sweep.spec import RunSpec
+
+    rows = [run_one(RunSpec(index=0, kind="identify", theta0=0.2, duration=1.0,
+                            options=(("measured", "cartpole.m,cartpole.l"), ("decay", d)))) for d in (8.0, 20.0)]
+    assert all(r["error"] is None and r["experiments_ended"] == "complete" for r in rows)
+    assert rows[1]["rig_s"] - rows[0]["rig_s"] == pytest.approx(12.0, abs=0.1)
 
 
 def test_the_intervals_widen_by_the_residuals_correlation():

@@ -25,7 +25,7 @@ from typing import Any
 from hil.sweep.execute import run_kind
 from hil.sweep.spec import RunSpec
 
-OPTIONS = {"measured": str, "rate": float}  # measured: keys separated by commas
+OPTIONS = {"measured": str, "rate": float, "decay": float}  # measured: keys separated by commas; decay [s]
 # the combinations the data determine (hil.ident.fit) and the file's physical keys, compared with the truth
 COMBINATIONS = ("M_total", "force_per_volt", "b_total", "coulomb", "L_eq", "R", "emf_per_speed")
 PHYSICAL = {"M": ("cartpole", "M"), "J": ("cartpole", "J"), "b": ("cartpole", "b"), "R": ("drive", "R"),
@@ -47,13 +47,16 @@ COLUMNS = (
 
 
 def options_of(spec: RunSpec) -> dict[str, Any]:
-    """The ``identify`` kind's options, checked: ``measured`` (keys START takes from the rig), ``rate`` [Hz]."""
+    """The ``identify`` kind's options, checked: ``measured`` (keys START takes from the rig), ``rate`` [Hz],
+    ``decay`` [s] (the free decay, as ``hil identify --decay``; default ``hil.ident.experiments.DECAY_S``)."""
     opts = dict(spec.options)
     for k, v in opts.items():
         if k not in OPTIONS:
             raise ValueError(f"unknown option {k!r} of an identify run; known: {', '.join(OPTIONS)}")
         if not isinstance(v, OPTIONS[k]) or (OPTIONS[k] is float and isinstance(v, bool)):
             raise ValueError(f"option {k}: expected {OPTIONS[k].__name__}, got {v!r}")
+    if "decay" in opts and not 3.0 <= opts["decay"] <= 60.0:  # hil identify --decay's range
+        raise ValueError(f"option decay: expected 3..60 s, got {opts['decay']!r}")
     return opts
 
 
@@ -94,14 +97,14 @@ def balance(design_params: Any, rig: Any, spec: RunSpec, rate: float | None) -> 
 @run_kind("identify", COLUMNS)
 def run_identify_kind(spec: RunSpec) -> dict[str, Any]:
     """Identify the hidden rig of ``spec`` through its frames, compare with the truth, balance it (module)."""
-    from hil.ident.experiments import Safety, plan
+    from hil.ident.experiments import DECAY_S, Safety, plan
     from hil.ident.fit import combinations, identify, to_params, validate
     from hil.ident.session import run_lockstep
 
     opts = options_of(spec)
     start, truth = start_and_truth(spec)
     safety = Safety.from_params(start)
-    session = run_lockstep(truth, start, safety, segments=plan(start, safety))
+    session = run_lockstep(truth, start, safety, segments=plan(start, safety, decay=opts.get("decay", DECAY_S)))
     exp = session.experiments
     row: dict[str, Any] = {"experiments_ended": exp.reason, "rig_s": session.rig_seconds,
                            "experiments_wall_s": session.wall_seconds}
