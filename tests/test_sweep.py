@@ -299,6 +299,12 @@ def test_a_stop_signal_keeps_the_rows_and_ends_the_workers(tmp_path, sig):
     ("[sweep]\nx0 = 0.5\n", "end stops"),
     ("[sweep]\nduration = 0.0\n", "duration"),
     ("[sweep]\noptions = { speed = 1 }\n", "unknown option 'speed'"),
+    # every kind's options are checked before the first run, not found wrong run by run
+    ("[sweep]\nkind = 'identify'\noptions = { decay = 100.0 }\n", "option decay: expected 3..60 s"),
+    ("[sweep]\nkind = 'identify'\noptions = { measured = 'cartpole.lenght' }\n", "'cartpole.lenght' is not a"),
+    ("[sweep]\nkind = 'identify'\noptions = { nope = 1 }\n", "unknown option 'nope'"),
+    ("[sweep]\nkind = 'fault'\noptions = { label = 'x', expect = 'maybe' }\n", "option expect"),
+    ("[sweep]\nkind = 'realism'\noptions = { rate = 'fast' }\n", "option rate"),
     ("not toml [", "not valid TOML"),
 ])
 def test_a_bad_sweep_file_is_exit_2_with_one_line(tmp_path, capsys, text, message):

@@ -133,12 +133,32 @@ ROW_COLUMNS = ("fault", "spec", "expected", "outcome", "ok", "stop_after_ms", "z
                "telemetry_rows", "cycles", "records_complete")
 
 
-@run_kind("fault", ROW_COLUMNS)
+EXPECTATIONS = ("balanced", "stop")
+
+
+def fault_options(spec: RunSpec) -> dict[str, Any]:
+    """The ``fault`` kind's options, checked: ``label`` (the row's name), ``expect`` (one of
+    :data:`EXPECTATIONS`) and, optionally, ``ideal_timing``."""
+    opts = dict(spec.options)
+    unknown = set(opts) - {"label", "expect", "ideal_timing"}
+    if unknown:
+        raise ValueError(f"unknown option(s) {', '.join(sorted(unknown))} of a fault run; known: label, expect, "
+                         "ideal_timing")
+    if not isinstance(opts.get("label"), str):
+        raise ValueError(f"option label: expected the scenario's name, got {opts.get('label')!r}")
+    if opts.get("expect") not in EXPECTATIONS:
+        raise ValueError(f"option expect: one of {', '.join(EXPECTATIONS)}, got {opts.get('expect')!r}")
+    if not isinstance(opts.get("ideal_timing", False), bool):
+        raise ValueError(f"option ideal_timing: expected true or false, got {opts['ideal_timing']!r}")
+    return opts
+
+
+@run_kind("fault", ROW_COLUMNS, options=fault_options)
 def run_fault_kind(spec: RunSpec) -> dict[str, Any]:
     """The run kind ``fault``: :func:`run_scenario` of the scenario ``spec`` describes (its label and
     expectation in ``options``, its fault specs in ``faults``) under the design of ``params`` + ``set_``,
     on the rig of ``params`` + ``set_`` + ``rig_set``."""
-    opts = dict(spec.options)
+    opts = fault_options(spec)
     sc = Scenario(str(opts["label"]), spec.faults, str(opts["expect"]), spec.duration)
     p = params_mod.load(spec.params, spec.set_)
     rig = params_mod.rig_override(p, spec.rig_set) if spec.rig_set else None

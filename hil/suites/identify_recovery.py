@@ -57,7 +57,28 @@ def options_of(spec: RunSpec) -> dict[str, Any]:
             raise ValueError(f"option {k}: expected {OPTIONS[k].__name__}, got {v!r}")
     if "decay" in opts and not 3.0 <= opts["decay"] <= 60.0:  # hil identify --decay's range
         raise ValueError(f"option decay: expected 3..60 s, got {opts['decay']!r}")
+    if "rate" in opts and not 10.0 <= opts["rate"] <= 10_000.0:
+        raise ValueError(f"option rate: expected 10..10000 Hz, got {opts['rate']!r}")
+    for key in measured_keys(opts):
+        sec, _, name = key.partition(".")
+        if not name or name not in _fields(sec):
+            raise ValueError(f"option measured: {key!r} is not a parameter (SECTION.KEY, e.g. cartpole.m)")
     return opts
+
+
+def measured_keys(opts: dict[str, Any]) -> list[str]:
+    """The ``measured`` option's keys (comma-separated SECTION.KEY)."""
+    return [k.strip() for k in opts.get("measured", "").split(",") if k.strip()]
+
+
+def _fields(section: str) -> set[str]:
+    """The keys of parameter section ``section`` (empty for no such section)."""
+    import dataclasses
+
+    from hil import params as params_mod
+
+    sec = getattr(params_mod.load("default"), section, None)
+    return {f.name for f in dataclasses.fields(sec)} if dataclasses.is_dataclass(sec) else set()
 
 
 def start_and_truth(spec: RunSpec) -> tuple[Any, Any]:
@@ -66,7 +87,7 @@ def start_and_truth(spec: RunSpec) -> tuple[Any, Any]:
 
     start = params_mod.load(spec.params, spec.set_)
     truth = params_mod.rig_override(start, spec.rig_set)
-    measured = [k.strip() for k in options_of(spec).get("measured", "").split(",") if k.strip()]
+    measured = measured_keys(options_of(spec))
     if measured:
         sets = []
         for key in measured:
@@ -94,7 +115,7 @@ def balance(design_params: Any, rig: Any, spec: RunSpec, rate: float | None) -> 
     return {"balanced": bool(s["balanced"]), "settle_time_s": s["settle_time_s"]}
 
 
-@run_kind("identify", COLUMNS)
+@run_kind("identify", COLUMNS, options=options_of)
 def run_identify_kind(spec: RunSpec) -> dict[str, Any]:
     """Identify the hidden rig of ``spec`` through its frames, compare with the truth, balance it (module)."""
     from hil.ident.experiments import DECAY_S, Safety, plan

@@ -136,7 +136,16 @@ def after_settling(res: Any, p_rig: Any) -> dict[str, Any]:
     }
 
 
-@run_kind("realism", REALISM_COLUMNS[2:])
+def realism_options(spec: RunSpec) -> tuple[str, str, dict[str, Any]]:
+    """(label, group, the ``sim`` options) of a ``realism`` run, checked (ValueError when wrong)."""
+    opts = dict(spec.options)
+    label, group = opts.pop("label", ""), opts.pop("group", "")
+    if not isinstance(label, str) or not isinstance(group, str):
+        raise ValueError(f"options label and group: expected strings, got {label!r}, {group!r}")
+    return label, group, sim_options(RunSpec(index=spec.index, options=tuple(opts.items())))
+
+
+@run_kind("realism", REALISM_COLUMNS[2:], options=realism_options)
 def run_realism_kind(spec: RunSpec) -> dict[str, Any]:
     """A lock-step run of the rig (``params`` + ``set_`` + ``rig_set``) under the design of ``params`` +
     ``set_``, catch from ``theta0``, and the realism columns (see the module)."""
@@ -144,9 +153,7 @@ def run_realism_kind(spec: RunSpec) -> dict[str, Any]:
     from hil.app.outcome import why_not_balanced
     from hil.app.sim import SimConfig, run_sim
 
-    opts = dict(spec.options)
-    label, group = opts.pop("label", ""), opts.pop("group", "")
-    opts = sim_options(RunSpec(index=spec.index, options=tuple(opts.items())))
+    label, group, opts = realism_options(spec)
     design = _design(spec.params, spec.set_, opts.get("rate"), None, None)
     p = params_mod.load(spec.params, spec.set_)
     rp = params_mod.rig_override(p, spec.rig_set) if spec.rig_set else p

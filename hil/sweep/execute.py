@@ -21,18 +21,24 @@ from hil.sweep.spec import RunSpec
 RunFn = Callable[[RunSpec], dict[str, Any]]
 RUN_KINDS: dict[str, RunFn] = {}
 KIND_COLUMNS: dict[str, tuple[str, ...]] = {}
+# per kind: checks a run's options before the sweep starts, raising ValueError (hil sweep exits 2)
+KIND_OPTION_CHECKS: dict[str, Callable[[RunSpec], Any]] = {}
 NONDETERMINISTIC = ("wall_s",)  # columns that differ between two runs of the same spec
 SIM_OPTIONS = {"recover": bool, "hold": str, "rate": float, "q": list, "r": float, "ideal_timing": bool,
                "start": str, "swing_up": bool}
 START_KINDS = ("upright", "hanging")  # option start: hanging makes theta0 the offset from hanging (pi + theta0)
 
 
-def run_kind(name: str, columns: tuple[str, ...]) -> Callable[[RunFn], RunFn]:
-    """Register ``fn`` as the run kind ``name`` whose rows have ``columns`` (after the common ones)."""
+def run_kind(name: str, columns: tuple[str, ...],
+             options: Callable[[RunSpec], Any] | None = None) -> Callable[[RunFn], RunFn]:
+    """Register ``fn`` as the run kind ``name`` whose rows have ``columns`` (after the common ones);
+    ``options(spec)`` checks a run's options (ValueError when wrong) before a sweep's first run starts."""
 
     def register(fn: RunFn) -> RunFn:
         RUN_KINDS[name] = fn
         KIND_COLUMNS[name] = columns
+        if options is not None:
+            KIND_OPTION_CHECKS[name] = options
         return fn
 
     return register
@@ -111,7 +117,7 @@ SIM_COLUMNS = ("balanced", "caught", "outcome", "final_mode", "reason", "settle_
                "fault_count", "first_fault", "cycles", "swing_up_time_s", "catch_attempts", "swing_peak_abs_x_m")
 
 
-@run_kind("sim", SIM_COLUMNS)
+@run_kind("sim", SIM_COLUMNS, options=sim_options)
 def run_sim_kind(spec: RunSpec) -> dict[str, Any]:
     """A lock-step run of the rig (``params`` + ``set_`` + ``rig_set``) under the design and controller of
     ``params`` + ``set_``: catch from ``theta0``, balance for ``duration``."""
@@ -182,8 +188,9 @@ def check_runs(specs: Sequence[RunSpec]) -> None:
             if spec.rig_set:
                 p = params_mod.rig_override(p, spec.rig_set)
             faults = [parse_fault(f) for f in spec.faults]
-            if spec.kind == "sim":
-                sim_options(spec)
+            check = KIND_OPTION_CHECKS.get(spec.kind)
+            if check is not None:
+                check(spec)
         except (HilError, ValueError) as err:
             raise HilError(f"{where}: {err}") from None
         if not abs(spec.x0) < p.track.length / 2:
