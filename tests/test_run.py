@@ -29,7 +29,9 @@ P = params.load("default")
 
 
 def start_rig(channel: str, stop: threading.Event, *, delay: float = 0.5, lifetime: float | None = None):
-    """The rig in a thread, powered up ``delay`` s from now (the controller is waiting by then) at 0.1 rad."""
+    """The rig in a thread, powered up ``delay`` s from now at 0.1 rad, held there (``hold="start"``, as a lab
+    holds the pendulum) until the controller enables the driver: a controller that started after the rig,
+    on a loaded machine, still catches from 0.1 rad, not from wherever the pendulum had fallen to."""
     clock = RealClock()
     io = FrameIO(open_bus(BusOptions.virtual(channel)), time_source=clock.now)
     holder: list[Rig] = []
@@ -37,7 +39,7 @@ def start_rig(channel: str, stop: threading.Event, *, delay: float = 0.5, lifeti
     def power_up() -> None:
         if stop.wait(delay):
             return
-        rig = Rig(P, io, theta0=0.1, t0=clock.now())
+        rig = Rig(P, io, theta0=0.1, t0=clock.now(), hold="start")
         holder.append(rig)
         until = clock.now() + lifetime if lifetime is not None else None
         run_realtime(rig, clock, should_stop=stop.is_set, until=until)

@@ -19,6 +19,7 @@ from hil.app.outcome import (
     is_balanced,
     swing_summary,
 )
+from hil.app.status import write_line
 from hil.control.controller import Controller, Mode, Supervision
 from hil.control.design import Design
 from hil.control.swingup import SwingUp
@@ -119,11 +120,7 @@ class WaitingLine:
 
     def _say(self, line: str) -> None:
         """One status line; a terminal that has gone away (EIO, a closed pipe) ends the lines, not the run."""
-        if self.stream is None:
-            return
-        try:
-            print(f"hil run: {line}", file=self.stream, flush=True)
-        except (OSError, ValueError):
+        if self.stream is not None and not write_line(self.stream, f"hil run: {line}\n"):
             self.stream = None
 
 

@@ -9,13 +9,14 @@ bench`` and the robustness sweep.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import sys
 import threading
 import time
 from collections.abc import Callable
 from typing import TextIO
+
+from hil.app.status import write_line
 
 FORCE_ENV = "HIL_PROGRESS"  # "1": on even when stderr is not a terminal
 
@@ -97,14 +98,7 @@ class Progress:
             if self._gone:
                 return
             text = self.line()
-            try:
-                if self.tty:
-                    self.stream.write("\r\x1b[2K" + text)
-                else:
-                    self.stream.write(text + "\n")
-                self.stream.flush()
-            except (OSError, ValueError):  # the terminal went away: the work goes on without its line
-                self._gone = True
+            self._gone = not write_line(self.stream, "\r\x1b[2K" + text if self.tty else text + "\n")
 
     def _tick(self) -> None:
         while not self._stop.wait(self.every):
@@ -135,6 +129,5 @@ class Progress:
         if self._ticker is not None:
             self._ticker.join(timeout=2.0)
         if self.tty and not self._gone:
-            with self._lock, contextlib.suppress(OSError, ValueError):
-                self.stream.write("\n")
-                self.stream.flush()
+            with self._lock:
+                write_line(self.stream, "\n")
