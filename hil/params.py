@@ -313,9 +313,14 @@ def _coerce(section: str, key: str, typ: Any, value: Any) -> Any:
     if typ in ("float", float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ParamsError(f"{where}: expected a number, got {value!r}")
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:
+            v = math.inf
         if not math.isfinite(v):
             raise ParamsError(f"{where}: must be finite, got {value!r}")
+        if v != value:  # an integer beyond 2**53 that a float would round
+            raise ParamsError(f"{where}: {value!r} has more digits than a float holds (integers up to 2**53 exactly)")
         return v
     if typ in ("int", int):
         if isinstance(value, bool) or not isinstance(value, int):

@@ -162,3 +162,10 @@ def test_the_quanser_ip02_preset_designs_a_stable_loop_that_balances_its_frictio
     s = run_sim(p, d, SimConfig(duration=4.0, rig_params=rig)).summary
     assert s["balanced"], s["reason"]
     assert s["max_abs_x_m"] < p.limits.x_max
+
+
+@pytest.mark.parametrize("value", [2**53 + 1, 10**400])
+def test_an_integer_a_float_cannot_hold_is_an_error_not_a_rounded_value(value):
+    """Hypothesis found bus.bitrate = 2**53 + 1 stored as 2**53; 10**400 overflowed float()."""
+    with pytest.raises(params.ParamsError, match=r"bus\.bitrate"):
+        params.override(params.load("default"), [f"bus.bitrate={value}"])
