@@ -166,6 +166,59 @@ def frame_bits(
     return stuffed_bits + total + _TAIL_BITS
 
 
+def _crc15_after_zeros(crc: int, nbytes: int) -> int:
+    """The CRC-15 register ``crc`` after ``nbytes`` zero bytes more."""
+    for _ in range(nbytes):
+        crc = ((crc << 8) & 0x7FFF) ^ _CRC15[(crc >> 7) & 0xFF]
+    return crc
+
+
+# The CRC is linear: the register after a payload is the header's register carried through as many zero
+# bytes, XOR each byte's own effect at its distance from the end. _CRC15_AT[k][byte]: the register, from
+# 0, after ``byte`` and k zero bytes.
+_CRC15_AT = tuple(tuple(_crc15_after_zeros(_CRC15[b], k) for b in range(256)) for k in range(8))
+
+
+def _stuff_rows(width: int) -> tuple[int, ...]:
+    """:func:`_stuff_table` with each entry the next row's offset times 8 plus the stuff bits (at most 2 per
+    byte): ``entry = rows[(entry_before >> 3) + byte]`` walks the stuffing state machine one lookup a byte."""
+    return tuple((e & 15) * (1 << width) * 8 + (e >> 4) for e in _stuff_table(width))
+
+
+_STUFF_ROWS, _STUFF7_ROWS = _stuff_rows(8), _stuff_rows(7)
+# 11-bit data frames by ID * 16 + length: (bits but the data's and CRC's stuff bits, the header's CRC register
+# carried through the data's length, stuffing row entry after the header, the data's CRC tables in order)
+_DATA_HEADERS: dict[int, tuple[int, int, int, tuple[tuple[int, ...], ...]]] = {}
+
+
+def _data_header(arbitration_id: int, n: int) -> tuple[int, int, int, tuple[tuple[int, ...], ...]]:
+    nbits, crc, state, total = _header(arbitration_id, n, False, False)
+    head = (nbits + 8 * n + 15 + total + _TAIL_BITS, _crc15_after_zeros(crc, n), state * 256 * 8,
+            _CRC15_AT[n - 1::-1] if n else ())
+    if len(_DATA_HEADERS) < _HEADERS_MAX:
+        _DATA_HEADERS[(arbitration_id & 0x7FF) * 16 + n] = head
+    return head
+
+
+def data_frame_bits(arbitration_id: int, data: bytes) -> int:
+    """:func:`frame_bits` of an 11-bit data frame of up to 8 bytes (what every frame of a lock-step run is),
+    the same count by table lookups: the CRC a lookup a byte with no carry between bytes, the stuffing one."""
+    n = len(data)
+    head = _DATA_HEADERS.get((arbitration_id & 0x7FF) * 16 + n)
+    if head is None:
+        if n > 8:
+            return frame_bits(arbitration_id, data)
+        head = _data_header(arbitration_id, n)
+    bits, crc, entry, crc_tables = head
+    rows = _STUFF_ROWS
+    for table, byte in zip(crc_tables, data):
+        crc ^= table[byte]
+        entry = rows[(entry >> 3) + byte]
+        bits += entry & 7
+    entry = rows[(entry >> 3) + (crc >> 7)]
+    return bits + (entry & 7) + (_STUFF7_ROWS[(entry >> 11) * 128 + (crc & 0x7F)] & 7)
+
+
 def message_bits(msg: can.Message, *, worst_case: bool = False) -> int:
     """:func:`frame_bits` of a python-can message; an error frame counts :data:`ERROR_FRAME_BITS`."""
     if msg.is_error_frame:
@@ -320,8 +373,8 @@ class QueuedIO:
         """Queue one classic 11-bit data frame at ``self.t``."""
         if type(data) is not bytes:
             data = bytes(data)  # the sender may reuse its buffer before the frame goes out
-        self.schedule.queue(self.t, arbitration_id, frame_bits(arbitration_id, data), self._deliver, arbitration_id,
-                            data)
+        self.schedule.queue(self.t, arbitration_id, data_frame_bits(arbitration_id, data), self._deliver,
+                            arbitration_id, data)
         return True
 
     def _deliver(self, t: float, arbitration_id: int, data: bytes) -> None:

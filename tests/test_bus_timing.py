@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from firmware_sim.bus_timing import (
     BusSchedule,
     crc15_bits,
+    data_frame_bits,
     frame_bits,
     frame_time,
     message_bits,
@@ -91,6 +92,16 @@ def test_stuff_bits_match_the_rule_written_out(arb, data):
     assert frame_bits(arb, data) == len(wire) + 13
     assert all(len(set(wire[i : i + 6])) == 2 for i in range(len(wire) - 5))  # never six equal bits on the wire
     assert frame_bits(arb, data) <= frame_bits(arb, data, worst_case=True)
+
+
+@settings(max_examples=500, deadline=None)
+@given(ids11, payloads)
+def test_the_data_frame_lookup_counts_what_the_general_path_counts(arb, data):
+    """The per-frame path of lock-step runs (the CRC a table a byte, no carry) is frame_bits bit for bit."""
+    body = base_frame_body(arb, data)
+    wire = stuffed(body + bits_of(crc15_reference(body), 15))
+    assert data_frame_bits(arb, data) == frame_bits(arb, data) == len(wire) + 13
+    assert data_frame_bits(arb, bytearray(data)) == frame_bits(arb, data)
 
 
 @settings(max_examples=300, deadline=None)
