@@ -160,6 +160,8 @@ def compile_accelerations(c: Coefficients, fr: Friction, drive: Drive, i_limit: 
 
 
 Step = Callable[[Full, float, float, float], Full]
+# run(state, dt, voltage, disturbance) -> substeps left (see :func:`compile_free_steps`)
+Run = Callable[["PlantState", float, float, float], int]
 
 
 def compile_free_step(c: Coefficients, fr: Friction, drive: Drive, i_limit: float,
@@ -174,13 +176,29 @@ def compile_free_step(c: Coefficients, fr: Friction, drive: Drive, i_limit: floa
     The function is generated (:func:`free_step_source`) for this plant: the constants are literals and
     the branches on the inductance and the current limit are decided once, not in every stage.
     """
-    scope: dict[str, object] = {"sin": math.sin, "cos": math.cos, "nan": math.nan}
-    exec(compile(free_step_source(c, fr, drive, i_limit), "<free step>", "exec"), scope)
+    return compile_free_steps(c, fr, drive, i_limit, phis, math.inf, 1.0)[0]
+
+
+def compile_free_steps(c: Coefficients, fr: Friction, drive: Drive, i_limit: float,
+                       phis: Callable[[float], tuple[float, ...]], x_stop: float, max_step: float) -> tuple[Step, Run]:
+    """(``step`` of :func:`compile_free_step`, ``run``): ``run(s, dt, voltage, disturbance)`` is
+    :meth:`Plant.advance`'s frictionless part on the :class:`PlantState` ``s``, the substeps of ``step``
+    written out in one loop (one call a ``dt`` [s], not one a substep, the state in locals).
+
+    It takes ``ceil(dt / max_step)`` equal substeps and stops after the first that leaves the travel
+    (-``x_stop``, ``x_stop``) [m], writes the state, time and flags back and returns the substeps left:
+    -1 when it took them all inside the travel, else how many the general substeps must still take after
+    the end stop (0 and more). The same arithmetic in the same order as ``step`` taken substep by substep.
+    """
+    scope: dict[str, object] = {"sin": math.sin, "cos": math.cos, "ceil": math.ceil, "nan": math.nan, "inf": math.inf}
+    src = free_step_source(c, fr, drive, i_limit, x_stop=x_stop, max_step=max_step)
+    exec(compile(src, "<free step>", "exec"), scope)
     return scope["make"](phis)  # type: ignore[operator, no-any-return]
 
 
-def free_step_source(c: Coefficients, fr: Friction, drive: Drive, i_limit: float) -> str:
-    """Python source of ``make(phis) -> step`` for :func:`compile_free_step`: every constant a literal
+def free_step_source(c: Coefficients, fr: Friction, drive: Drive, i_limit: float, *, x_stop: float = math.inf,
+                     max_step: float = 1.0) -> str:
+    """Python source of ``make(phis) -> (step, run)`` for :func:`compile_free_steps`: every constant a literal
     (``repr``, exact), only the branches this plant takes (inductance > 0 or quasi-static, a current limit or
     none)."""
     a11, ml, jp, mgl, b = (repr(float(v)) for v in c)
@@ -205,42 +223,59 @@ def free_step_source(c: Coefficients, fr: Friction, drive: Drive, i_limit: float
                 f"        det = {a11} * {jp} - a12 * a12",
                 f"        a{n}, b{n} = ({a11} * r2 - a12 * r1) / det, ({jp} * r1 - a12 * r2) / det"]
 
+    # the factors of a step of h, then the step from (th, w, x, v, i) ending in k = h / 6 and v_new, i_new
+    factors = ["        hh2 = 0.5 * h"]
+    if inductive:
+        factors += ["        if h != last_h:", "            last_h, last_phis = h, phis(h)",
+                    "        e2, p1h, ez, c1, c23, c4 = last_phis", "        hh = hh2 * p1h"]
+    body = [] if inductive else quasi("i", "v")
+    body += stage("1", "th", "w", "v", "i")
+    body.append("        th2, w2, v2 = th + hh2 * w, w + hh2 * a1, v + hh2 * b1")
+    if inductive:
+        body += [f"        n1 = (voltage - {ke} * v) / {L}", "        i2 = e2 * i + hh * n1", *clamp_lines("i2")]
+    else:
+        body += quasi("i2", "v2")
+    body += stage("2", "th2", "w2", "v2", "i2")
+    body.append("        th3, w3, v3 = th + hh2 * w2, w + hh2 * a2, v + hh2 * b2")
+    if inductive:
+        body += [f"        n2 = (voltage - {ke} * v2) / {L}", "        i3 = e2 * i + hh * n2", *clamp_lines("i3")]
+    else:
+        body += quasi("i3", "v3")
+    body += stage("3", "th3", "w3", "v3", "i3")
+    body.append("        th4, w4, v4 = th + h * w3, w + h * a3, v + h * b3")
+    if inductive:
+        body += [f"        n3 = (voltage - {ke} * v3) / {L}", "        i4 = e2 * i2 + hh * (2.0 * n3 - n1)",
+                 *clamp_lines("i4")]
+    else:
+        body += quasi("i4", "v4")
+    body += stage("4", "th4", "w4", "v4", "i4")
+    body += ["        k = h / 6.0", "        v_new = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)"]
+    if inductive:
+        body += [f"        n4 = (voltage - {ke} * v4) / {L}",
+                 "        i_new = ez * i + h * (c1 * n1 + c23 * (n2 + n3) + c4 * n4)", *clamp_lines("i_new")]
+    else:
+        body += quasi("i_new", "v_new")
+    new_state = ["(th + k * (w + 2.0 * w2 + 2.0 * w3 + w4), w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4),",
+                 "x + k * (v + 2.0 * v2 + 2.0 * v3 + v4), v_new, i_new)"]
     out = ["def make(phis):", "    last_h, last_phis = nan, ()", "",
            "    def step(y, h, voltage, disturbance):", "        nonlocal last_h, last_phis",
-           "        th, w, x, v, i = y", "        hh2 = 0.5 * h"]
-    if inductive:
-        out += ["        if h != last_h:", "            last_h, last_phis = h, phis(h)",
-                "        e2, p1h, ez, c1, c23, c4 = last_phis", "        hh = hh2 * p1h"]
-    else:
-        out += quasi("i", "v")
-    out += stage("1", "th", "w", "v", "i")
-    out.append("        th2, w2, v2 = th + hh2 * w, w + hh2 * a1, v + hh2 * b1")
-    if inductive:
-        out += [f"        n1 = (voltage - {ke} * v) / {L}", "        i2 = e2 * i + hh * n1", *clamp_lines("i2")]
-    else:
-        out += quasi("i2", "v2")
-    out += stage("2", "th2", "w2", "v2", "i2")
-    out.append("        th3, w3, v3 = th + hh2 * w2, w + hh2 * a2, v + hh2 * b2")
-    if inductive:
-        out += [f"        n2 = (voltage - {ke} * v2) / {L}", "        i3 = e2 * i + hh * n2", *clamp_lines("i3")]
-    else:
-        out += quasi("i3", "v3")
-    out += stage("3", "th3", "w3", "v3", "i3")
-    out.append("        th4, w4, v4 = th + h * w3, w + h * a3, v + h * b3")
-    if inductive:
-        out += [f"        n3 = (voltage - {ke} * v3) / {L}", "        i4 = e2 * i2 + hh * (2.0 * n3 - n1)",
-                *clamp_lines("i4")]
-    else:
-        out += quasi("i4", "v4")
-    out += stage("4", "th4", "w4", "v4", "i4")
-    out += ["        k = h / 6.0", "        v_new = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)"]
-    if inductive:
-        out += [f"        n4 = (voltage - {ke} * v4) / {L}",
-                "        i_new = ez * i + h * (c1 * n1 + c23 * (n2 + n3) + c4 * n4)", *clamp_lines("i_new")]
-    else:
-        out += quasi("i_new", "v_new")
-    out += ["        return (th + k * (w + 2.0 * w2 + 2.0 * w3 + w4), w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4),",
-            "                x + k * (v + 2.0 * v2 + 2.0 * v3 + v4), v_new, i_new)", "", "    return step"]
+           "        th, w, x, v, i = y", *factors, *body,
+           f"        return {new_state[0]}", f"                {new_state[1]}", ""]
+    wanted = "i" if inductive else f"(voltage - {ke} * v) / {R}"
+    limited = f"abs({wanted}) >= {lim!r}" if lim > 0 else "False"
+    out += ["    def run(s, dt, voltage, disturbance):", "        nonlocal last_h, last_phis",
+            "        if dt <= 0:", "            return -1",
+            f"        n = ceil(dt / {float(max_step)!r} - 1e-9)", "        if n < 1:", "            n = 1",
+            "        h = dt / n", *factors,
+            "        th, w, x, v, i, t = s.theta, s.theta_dot, s.x, s.x_dot, s.current, s.t",
+            "        left = -1", "        while n:", "            n -= 1",
+            *("    " + line for line in body),
+            f"            th, w, x, v, i = {new_state[0]}", f"                {new_state[1]}",
+            "            t += h", f"            if not {-float(x_stop)!r} < x < {float(x_stop)!r}:",
+            "                left = n", "                break",
+            "        s.theta, s.theta_dot, s.x, s.x_dot, s.current, s.t = th, w, x, v, i, t",
+            "        s.stuck = s.pivot_stuck = False", f"        s.current_limited = {limited}",
+            "        return left", "", "    return step, run"]
     return "\n".join(out) + "\n"
 
 
@@ -343,7 +378,8 @@ class Plant:
         self._phi_cache: dict[float, tuple[float, ...]] = {}
         self._phi_h, self._phi_last = math.nan, ()  # the last h asked for and its factors
         self._accel = compile_accelerations(self.coef, self.fr, self.drive, self.i_limit)
-        self._free_step = compile_free_step(self.coef, self.fr, self.drive, self.i_limit, self._phis)
+        self._free_step, self._free_run = compile_free_steps(self.coef, self.fr, self.drive, self.i_limit, self._phis,
+                                                             self.x_stop, max_step)
 
     # -- stick/slip modes ---------------------------------------------------------------------------
     def _modes(self, y: Full, voltage: float, disturbance: float) -> tuple[int, int]:
@@ -538,32 +574,18 @@ class Plant:
 
     def advance(self, dt: float, voltage: float, disturbance: float = 0.0) -> None:
         """Integrate ``dt`` [s] with the motor at ``voltage`` [V] and a cart force ``disturbance`` [N]."""
-        if dt <= 0:
-            return
-        n = max(1, math.ceil(dt / self.max_step - 1e-9))
-        h = dt / n
         s = self.s
         if not (self._dry or s.at_stop):
-            # no joint can be held: the substeps of :meth:`_substep` in locals, the state written back once
-            # (or where the cart reaches an end stop, from where the general substeps go on)
-            step, x_stop = self._free_step, self.x_stop
-            y: Full = (s.theta, s.theta_dot, s.x, s.x_dot, s.current)
-            t = s.t
-            for k in range(n):
-                y = step(y, h, voltage, disturbance)
-                t += h
-                if not -x_stop < y[2] < x_stop:
-                    n -= k + 1
-                    break
-            else:
-                n = 0
-            s.theta, s.theta_dot, s.x, s.x_dot, s.current = y
-            s.t = t
-            s.stuck = s.pivot_stuck = False
-            i = y[4] if self.drive.L > 0 else (voltage - self.ke * y[3]) / self.drive.R
-            s.current_limited = self.i_limit > 0 and abs(i) >= self.i_limit
-            if n == 0 and -x_stop < y[2] < x_stop:
+            # no joint can be held: the substeps of :meth:`_substep` in one generated loop, the state written
+            # back once (or where the cart reaches an end stop, from where the general substeps go on)
+            left = self._free_run(s, dt, voltage, disturbance)
+            if left < 0:
                 return
             self._end_stops()
-        for _ in range(n):
+        elif dt <= 0:
+            return
+        else:
+            left = max(1, math.ceil(dt / self.max_step - 1e-9))
+        h = dt / max(1, math.ceil(dt / self.max_step - 1e-9))
+        for _ in range(left):
             self._substep(h, voltage, disturbance)
