@@ -180,7 +180,8 @@ def compile_free_step(c: Coefficients, fr: Friction, drive: Drive, i_limit: floa
 
 
 def compile_free_steps(c: Coefficients, fr: Friction, drive: Drive, i_limit: float,
-                       phis: Callable[[float], tuple[float, ...]], x_stop: float, max_step: float) -> tuple[Step, Run]:
+                       phis: Callable[[float], tuple[float, ...]], x_stop: float, max_step: float,
+                       cache: dict[float, tuple[float, ...]] | None = None) -> tuple[Step, Run]:
     """(``step`` of :func:`compile_free_step`, ``run``): ``run(s, dt, voltage, disturbance)`` is
     :meth:`Plant.advance`'s frictionless part on the :class:`PlantState` ``s``, the substeps of ``step``
     written out in one loop (one call a ``dt`` [s], not one a substep, the state in locals).
@@ -189,16 +190,18 @@ def compile_free_steps(c: Coefficients, fr: Friction, drive: Drive, i_limit: flo
     (-``x_stop``, ``x_stop``) [m], writes the state, time and flags back and returns the substeps left:
     -1 when it took them all inside the travel, else how many the general substeps must still take after
     the end stop (0 and more). The same arithmetic in the same order as ``step`` taken substep by substep.
+    ``cache`` is ``phis``'s own cache of factors by h (``Plant._phi_cache``), looked up before calling it.
     """
+    cache = {} if cache is None else cache
     scope: dict[str, object] = {"sin": math.sin, "cos": math.cos, "ceil": math.ceil, "nan": math.nan, "inf": math.inf}
     src = free_step_source(c, fr, drive, i_limit, x_stop=x_stop, max_step=max_step)
     exec(compile(src, "<free step>", "exec"), scope)
-    return scope["make"](phis)  # type: ignore[operator, no-any-return]
+    return scope["make"](phis, cache)  # type: ignore[operator, no-any-return]
 
 
 def free_step_source(c: Coefficients, fr: Friction, drive: Drive, i_limit: float, *, x_stop: float = math.inf,
                      max_step: float = 1.0) -> str:
-    """Python source of ``make(phis) -> (step, run)`` for :func:`compile_free_steps`: every constant a literal
+    """Python source of ``make(phis, cache) -> (step, run)`` for :func:`compile_free_steps`: every constant a literal
     (``repr``, exact), only the branches this plant takes (inductance > 0 or quasi-static, a current limit or
     none)."""
     a11, ml, jp, mgl, b = (repr(float(v)) for v in c)
@@ -223,11 +226,15 @@ def free_step_source(c: Coefficients, fr: Friction, drive: Drive, i_limit: float
                 f"        det = {a11} * {jp} - a12 * a12",
                 f"        a{n}, b{n} = ({a11} * r2 - a12 * r1) / det, ({jp} * r1 - a12 * r2) / det"]
 
-    # the factors of a step of h, then the step from (th, w, x, v, i) ending in k = h / 6 and v_new, i_new
+    # the factors of a step of h (run: the h of each call differs from the last one's, so the cache first),
+    # then the step from (th, w, x, v, i) ending in k = h / 6 and v_new, i_new
     factors = ["        hh2 = 0.5 * h"]
+    run_factors = list(factors)
     if inductive:
         factors += ["        if h != last_h:", "            last_h, last_phis = h, phis(h)",
                     "        e2, p1h, ez, c1, c23, c4 = last_phis", "        hh = hh2 * p1h"]
+        run_factors += ["        got = cache.get(h)", "        if got is None:", "            got = phis(h)",
+                        "        e2, p1h, ez, c1, c23, c4 = got", "        hh = hh2 * p1h"]
     body = [] if inductive else quasi("i", "v")
     body += stage("1", "th", "w", "v", "i")
     body.append("        th2, w2, v2 = th + hh2 * w, w + hh2 * a1, v + hh2 * b1")
@@ -257,16 +264,15 @@ def free_step_source(c: Coefficients, fr: Friction, drive: Drive, i_limit: float
         body += quasi("i_new", "v_new")
     new_state = ["(th + k * (w + 2.0 * w2 + 2.0 * w3 + w4), w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4),",
                  "x + k * (v + 2.0 * v2 + 2.0 * v3 + v4), v_new, i_new)"]
-    out = ["def make(phis):", "    last_h, last_phis = nan, ()", "",
+    out = ["def make(phis, cache):", "    last_h, last_phis = nan, ()", "",
            "    def step(y, h, voltage, disturbance):", "        nonlocal last_h, last_phis",
            "        th, w, x, v, i = y", *factors, *body,
            f"        return {new_state[0]}", f"                {new_state[1]}", ""]
     wanted = "i" if inductive else f"(voltage - {ke} * v) / {R}"
     limited = f"abs({wanted}) >= {lim!r}" if lim > 0 else "False"
-    out += ["    def run(s, dt, voltage, disturbance):", "        nonlocal last_h, last_phis",
-            "        if dt <= 0:", "            return -1",
+    out += ["    def run(s, dt, voltage, disturbance):", "        if dt <= 0:", "            return -1",
             f"        n = ceil(dt / {float(max_step)!r} - 1e-9)", "        if n < 1:", "            n = 1",
-            "        h = dt / n", *factors,
+            "        h = dt / n", *run_factors,
             "        th, w, x, v, i, t = s.theta, s.theta_dot, s.x, s.x_dot, s.current, s.t",
             "        left = -1", "        while n:", "            n -= 1",
             *("    " + line for line in body),
@@ -379,7 +385,7 @@ class Plant:
         self._phi_h, self._phi_last = math.nan, ()  # the last h asked for and its factors
         self._accel = compile_accelerations(self.coef, self.fr, self.drive, self.i_limit)
         self._free_step, self._free_run = compile_free_steps(self.coef, self.fr, self.drive, self.i_limit, self._phis,
-                                                             self.x_stop, max_step)
+                                                             self.x_stop, max_step, self._phi_cache)
 
     # -- stick/slip modes ---------------------------------------------------------------------------
     def _modes(self, y: Full, voltage: float, disturbance: float) -> tuple[int, int]:
