@@ -318,7 +318,12 @@ class BusSchedule:
             self._current = None
             self.busy = False
             end = self._free = cur[0]
-            self._refresh()
+            pending = self._pending  # :meth:`_refresh` written out: this runs for every frame
+            if not pending:
+                self.next_t = math.inf
+            else:
+                first = pending[0][0] if len(pending) == 1 else min(f[0] for f in pending)
+                self.next_t = first if first > end else end
             if cur[1] is not None:
                 self.sent += 1
                 cur[1](end, *cur[2])
@@ -326,14 +331,19 @@ class BusSchedule:
         start = self.next_t
         if start == math.inf:
             return
-        best = None
-        for f in self._pending:
-            if f[0] <= start and (best is None or f[1] < best[1] or (f[1] == best[1] and f[2] < best[2])):
-                best = f
-        assert best is not None
-        self._pending.remove(best)
-        self._current = [start + best[3], best[4], best[5]]
-        self.next_t = start + best[3]
+        pending = self._pending
+        if len(pending) == 1:  # the common case: one frame waits, and next_t is its start
+            best = pending.pop()
+        else:
+            best = None
+            for f in pending:
+                if f[0] <= start and (best is None or f[1] < best[1] or (f[1] == best[1] and f[2] < best[2])):
+                    best = f
+            assert best is not None
+            pending.remove(best)
+        end = start + best[3]
+        self._current = [end, best[4], best[5]]
+        self.next_t = end
         self.busy = True
         self.busy_time += best[3]
         if best[4] is None:  # the foreign node offers its next frame a period after this one was due

@@ -58,6 +58,7 @@ class Rig:
         for periodic in (self.encoder_node.sample_due, self.encoder_node.heartbeat_due,
                          self.driver_node.status_due, self.driver_node.heartbeat_due):
             periodic.restart(t0)
+        self.due = t0  # :meth:`next_due`, kept up to date by :meth:`tick` and :meth:`reschedule`
         self.disturbance_std = disturbance_std
         self._rng = random.Random(seed)
         self._disturbance = 0.0
@@ -110,14 +111,16 @@ class Rig:
         """Advance to ``now``, run the driver's watchdog and send every frame that is due."""
         self.advance_to(now)
         s = self.plant.s
-        self.driver_node.tick(now, s.current, s.at_stop, s.current_limited)
-        if self.encoder_node.tick(now, s.x, s.theta):
+        enc, drv = self.encoder_node, self.driver_node
+        drv.tick(now, s.current, s.at_stop, s.current_limited)
+        if enc.tick(now, s.x, s.theta):
             if self.faults is not None:
                 self.faults.on_period()
             if self.disturbance_std > 0:
                 self._disturbance = self._rng.gauss(0.0, self.disturbance_std)
             if self.on_sample is not None:
                 self.on_sample(now)
+        self.due = min(enc.sample_due.next, enc.heartbeat_due.next, drv.status_due.next, drv.heartbeat_due.next)
 
     def handle(self, frame: can.Message, now: float) -> str:
         """A received frame at ``now``: integrate up to it, then let the driver node take it."""
@@ -138,9 +141,13 @@ class Rig:
         return n
 
     def next_due(self) -> float:
-        """The earliest time a node has something to send [s]."""
-        return min(self.encoder_node.sample_due.next, self.encoder_node.heartbeat_due.next,
-                   self.driver_node.status_due.next, self.driver_node.heartbeat_due.next)
+        """The earliest time a node has something to send [s] (:attr:`due`)."""
+        return self.due
+
+    def reschedule(self) -> None:
+        """Take in due times set from outside (a node's ``Periodic.restart``) into :attr:`due`."""
+        enc, drv = self.encoder_node, self.driver_node
+        self.due = min(enc.sample_due.next, enc.heartbeat_due.next, drv.status_due.next, drv.heartbeat_due.next)
 
     def stats(self) -> dict[str, Any]:
         """Frames sent and received per kind, driver counters, plant events."""

@@ -132,6 +132,7 @@ class _LockstepBus:
         """Take ``rig`` (built on :attr:`rig_tx`) into the schedule: its encoder samples ``lead`` early."""
         self.rig = rig
         rig.encoder_node.sample_due.restart(self.t0 - self.lead)
+        rig.reschedule()
 
     def _arrived_for_rig(self, t: float) -> None:
         when = next_update(t, self.t0, self.pwm)
@@ -147,14 +148,14 @@ class _LockstepBus:
         rig, sched, polls, rig_tx = self.rig, self.sched, self.polls, self.rig_tx
         assert rig is not None
         end = t + 1e-12
-        tr = rig.next_due()  # changes only when the rig ticks
+        tr = rig.due  # changes only when the rig ticks
         while True:
             tb = sched.next_t
             tp = polls[0] if polls else math.inf
             if tr <= end and tr <= tb and tr <= tp:
                 rig_tx.t = tr
                 rig.tick(tr)
-                tr = rig.next_due()
+                tr = rig.due
             elif tb <= tp and (tb < t or (tb <= end and sched.busy)):
                 sched.step()
             elif tp <= end:
@@ -252,7 +253,7 @@ def run_sim(p: RigParams, design: Design, cfg: SimConfig, *,
                 if progress is not None and k % 1000 == 0:
                     progress(t - t0)
                 # the rig's events up to this deadline (the command of the last cycle was taken then)
-                while (due := rig.next_due()) <= t + 1e-12:
+                while (due := rig.due) <= t + 1e-12:
                     rig.tick(due)
                 rig.advance_to(t)
                 if foreign is not None:
