@@ -88,3 +88,25 @@ def test_encoder_node_sends_at_its_rate_with_a_rolling_counter(buses):
     assert len(counters) == 300
     assert counters[:3] == [0, 1, 2] and counters[256] == 0
     assert node.sent["HeartbeatEncoder"] == 3
+
+
+def test_the_rig_is_next_due_at_the_earliest_of_its_nodes_due_times(buses):
+    """Rig.next_due is kept as an attribute: after every tick, and after a due time restarted from outside
+    and taken in by reschedule, it is the earliest time any node has something to send."""
+    from firmware_sim.rig import Rig
+
+    _, io = buses
+    rig = Rig(params.load("default"), io, t0=0.0)
+
+    def earliest() -> float:
+        enc, drv = rig.encoder_node, rig.driver_node
+        return min(enc.sample_due.next, enc.heartbeat_due.next, drv.status_due.next, drv.heartbeat_due.next)
+
+    assert rig.next_due() == earliest() == 0.0
+    for _ in range(250):
+        rig.tick(rig.next_due())
+        assert rig.next_due() == earliest() > rig.t
+    rig.encoder_node.sample_due.restart(rig.t + 0.5)
+    rig.driver_node.status_due.restart(rig.t + 0.3)
+    rig.reschedule()
+    assert rig.next_due() == earliest() == rig.driver_node.heartbeat_due.next
