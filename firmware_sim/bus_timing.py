@@ -267,7 +267,8 @@ class BusSchedule:
         self._pending: list[list[Any]] = []
         self._seq = 0
         self._free = -math.inf  # the bus is idle from this time on (it has been idle before the run)
-        self._current: list[Any] | None = None  # [end, deliver, args] of the frame on the wire
+        self._current: list[Any] | None = None  # the waiting frame's list above, now on the wire
+        self._end = -math.inf  # when the frame on the wire ends [s]
         self.busy = False
         # :meth:`next_event`, kept up to date by queue and step (the lock-step loop reads it many times a
         # cycle: an attribute, not a scan of the waiting frames)
@@ -288,6 +289,11 @@ class BusSchedule:
     def queue(self, ready: float, arbitration_id: int, bits: int, deliver: Callable[..., Any], *args: Any) -> None:
         """A frame of ``bits`` bits handed over at ``ready`` [s]; ``deliver(t, *args)`` runs when it has arrived
         at ``t``."""
+        self.queue_args(ready, arbitration_id, bits, deliver, args)
+
+    def queue_args(self, ready: float, arbitration_id: int, bits: int, deliver: Callable[..., Any],
+                   args: tuple[Any, ...]) -> None:
+        """:meth:`queue` with the arguments of ``deliver`` as one tuple (the per-frame path of :class:`QueuedIO`)."""
         self._seq += 1
         self._pending.append([ready, arbitration_id, self._seq, bits * self.bit_time, deliver, args])
         if self._current is None:
@@ -298,7 +304,7 @@ class BusSchedule:
     def _refresh(self) -> None:
         """Recompute :attr:`next_t` from the frame on the wire or the waiting frames."""
         if self._current is not None:
-            self.next_t = self._current[0]
+            self.next_t = self._end
             return
         pending = self._pending
         if not pending:
@@ -317,16 +323,16 @@ class BusSchedule:
         if cur is not None:
             self._current = None
             self.busy = False
-            end = self._free = cur[0]
+            end = self._free = self._end
             pending = self._pending  # :meth:`_refresh` written out: this runs for every frame
             if not pending:
                 self.next_t = math.inf
             else:
                 first = pending[0][0] if len(pending) == 1 else min(f[0] for f in pending)
                 self.next_t = first if first > end else end
-            if cur[1] is not None:
+            if cur[4] is not None:
                 self.sent += 1
-                cur[1](end, *cur[2])
+                cur[4](end, *cur[5])
             return
         start = self.next_t
         if start == math.inf:
@@ -341,9 +347,8 @@ class BusSchedule:
                     best = f
             assert best is not None
             pending.remove(best)
-        end = start + best[3]
-        self._current = [end, best[4], best[5]]
-        self.next_t = end
+        end = self._end = self.next_t = start + best[3]
+        self._current = best
         self.busy = True
         self.busy_time += best[3]
         if best[4] is None:  # the foreign node offers its next frame a period after this one was due
@@ -358,7 +363,7 @@ class BusSchedule:
     def waiting(self) -> int:
         """Frames of ours queued or on the wire (the foreign load's are not counted)."""
         n = sum(1 for f in self._pending if f[4] is not None)
-        return n + (1 if self._current is not None and self._current[1] is not None else 0)
+        return n + (1 if self._current is not None and self._current[4] is not None else 0)
 
 
 class QueuedIO:
@@ -378,17 +383,19 @@ class QueuedIO:
         self.recv = io.recv
         self.stats = io.stats
         self.bus = io.bus
+        self._queue = schedule.queue_args
+        self._send = io.send
 
     def send(self, arbitration_id: int, data: bytes) -> bool:
         """Queue one classic 11-bit data frame at ``self.t``."""
         if type(data) is not bytes:
             data = bytes(data)  # the sender may reuse its buffer before the frame goes out
-        self.schedule.queue(self.t, arbitration_id, data_frame_bits(arbitration_id, data), self._deliver,
-                            arbitration_id, data)
+        self._queue(self.t, arbitration_id, data_frame_bits(arbitration_id, data), self._deliver,
+                    (arbitration_id, data))
         return True
 
     def _deliver(self, t: float, arbitration_id: int, data: bytes) -> None:
-        self.io.send(arbitration_id, data)
+        self._send(arbitration_id, data)
         if self.arrived is not None:
             self.arrived(t)
 

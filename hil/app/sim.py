@@ -145,13 +145,13 @@ class _LockstepBus:
         On a tie the rig's sends come first (they take part in the arbitration at that instant); a frame
         that would start exactly at ``t`` waits for the controller's frames handed over at ``t``.
         """
-        rig, sched, polls, rig_tx = self.rig, self.sched, self.polls, self.rig_tx
+        rig, sched, polls, rig_tx, inf = self.rig, self.sched, self.polls, self.rig_tx, math.inf
         assert rig is not None
         end = t + 1e-12
         tr = rig.due  # changes only when the rig ticks
         while True:
             tb = sched.next_t
-            tp = polls[0] if polls else math.inf
+            tp = polls[0] if polls else inf
             if tr <= end and tr <= tb and tr <= tp:
                 rig_tx.t = tr
                 rig.tick(tr)
