@@ -179,13 +179,14 @@ def _crc15_after_zeros(crc: int, nbytes: int) -> int:
 _CRC15_AT = tuple(tuple(_crc15_after_zeros(_CRC15[b], k) for b in range(256)) for k in range(8))
 
 
-def _stuff_rows(width: int) -> tuple[int, ...]:
-    """:func:`_stuff_table` with each entry the next row's offset times 8 plus the stuff bits (at most 2 per
-    byte): ``entry = rows[(entry_before >> 3) + byte]`` walks the stuffing state machine one lookup a byte."""
-    return tuple((e & 15) * (1 << width) * 8 + (e >> 4) for e in _stuff_table(width))
+def _stuff_rows(table: tuple[int, ...], width: int) -> tuple[int, ...]:
+    """:func:`_stuff_table` ``table`` of ``width`` with each entry the next row's offset times 8 plus the stuff
+    bits (at most 2 per byte): ``entry = rows[(entry_before >> 3) + byte]`` walks the stuffing state machine one
+    lookup a byte."""
+    return tuple((e & 15) * (1 << width) * 8 + (e >> 4) for e in table)
 
 
-_STUFF_ROWS, _STUFF7_ROWS = _stuff_rows(8), _stuff_rows(7)
+_STUFF_ROWS, _STUFF7_ROWS = _stuff_rows(_STUFF, 8), _stuff_rows(_STUFF7, 7)
 # 11-bit data frames by ID * 16 + length: (bits but the data's and CRC's stuff bits, the header's CRC register
 # carried through the data's length, stuffing row entry after the header, the data's CRC tables in order)
 _DATA_HEADERS: dict[int, tuple[int, int, int, tuple[tuple[int, ...], ...]]] = {}
