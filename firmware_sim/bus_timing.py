@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from itertools import repeat
+from operator import add
 from typing import Any
 
 import can
@@ -66,15 +68,25 @@ def _stuff_bit(state: int, bit: int) -> tuple[int, int]:
 
 def _stuff_table(width: int) -> tuple[int, ...]:
     """For every stuffing state and every ``width``-bit value (most significant first): the stuff bits it
-    needs times 16 plus the state after it."""
+    needs times 16 plus the state after it. Up to 4 bits one bit at a time, wider ones as their leading bits
+    followed by the last 4 (two lookups an entry: the import builds the 8-bit table in a millisecond)."""
     table = []
+    if width <= 4:
+        for state in range(10):
+            for bits in range(1 << width):
+                s, n = state, 0
+                for i in range(width - 1, -1, -1):
+                    s, k = _stuff_bit(s, (bits >> i) & 1)
+                    n += k
+                table.append(n * 16 + s)
+        return tuple(table)
+    lead_width = width - 4
+    lead, last = _stuff_table(lead_width), _stuff_table(4)
     for state in range(10):
         for bits in range(1 << width):
-            s, n = state, 0
-            for i in range(width - 1, -1, -1):
-                s, k = _stuff_bit(s, (bits >> i) & 1)
-                n += k
-            table.append(n * 16 + s)
+            e = lead[(state << lead_width) + (bits >> 4)]
+            f = last[(e & 15) * 16 + (bits & 15)]
+            table.append(((e >> 4) + (f >> 4)) * 16 + (f & 15))
     return tuple(table)
 
 
@@ -186,15 +198,30 @@ def _stuff_rows(table: tuple[int, ...], width: int) -> tuple[int, ...]:
     return tuple((e & 15) * (1 << width) * 8 + (e >> 4) for e in table)
 
 
-_STUFF_ROWS, _STUFF7_ROWS = _stuff_rows(_STUFF, 8), _stuff_rows(_STUFF7, 7)
+_STUFF7_ROWS = _stuff_rows(_STUFF7, 7)
+# The stuffing state machine over data bytes with the running count of stuff bits in the entry:
+# _STUFF_RUN[state * 8192 + total * 256 + byte] = next state * 8192 + (total + the byte's stuff bits) * 256, so
+# ``entry = _STUFF_RUN[entry + byte]`` is the whole step of a byte (total < 32: 8 bytes and a CRC need <= 20).
+def _stuff_run() -> tuple[int, ...]:
+    """:data:`_STUFF_RUN`, each state's row of 256 built once and shifted per running total (at C speed)."""
+    out: list[int] = []
+    for state in range(10):
+        row = [(e & 15) * 8192 + (e >> 4) * 256 for e in _STUFF[state * 256:(state + 1) * 256]]
+        for total in range(32):
+            out.extend(map(add, row, repeat(total * 256, 256)))
+    return tuple(out)
+
+
+_STUFF_RUN = _stuff_run()
+_C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7 = _CRC15_AT
 # 11-bit data frames by ID * 16 + length: (bits but the data's and CRC's stuff bits, the header's CRC register
-# carried through the data's length, stuffing row entry after the header, the data's CRC tables in order)
+# carried through the data's length, stuffing entry after the header, the data's CRC tables in order)
 _DATA_HEADERS: dict[int, tuple[int, int, int, tuple[tuple[int, ...], ...]]] = {}
 
 
 def _data_header(arbitration_id: int, n: int) -> tuple[int, int, int, tuple[tuple[int, ...], ...]]:
     nbits, crc, state, total = _header(arbitration_id, n, False, False)
-    head = (nbits + 8 * n + 15 + total + _TAIL_BITS, _crc15_after_zeros(crc, n), state * 256 * 8,
+    head = (nbits + 8 * n + 15 + total + _TAIL_BITS, _crc15_after_zeros(crc, n), state * 8192,
             _CRC15_AT[n - 1::-1] if n else ())
     if len(_DATA_HEADERS) < _HEADERS_MAX:
         _DATA_HEADERS[(arbitration_id & 0x7FF) * 16 + n] = head
@@ -203,21 +230,26 @@ def _data_header(arbitration_id: int, n: int) -> tuple[int, int, int, tuple[tupl
 
 def data_frame_bits(arbitration_id: int, data: bytes) -> int:
     """:func:`frame_bits` of an 11-bit data frame of up to 8 bytes (what every frame of a lock-step run is),
-    the same count by table lookups: the CRC a lookup a byte with no carry between bytes, the stuffing one."""
+    the same count by table lookups: the CRC a lookup a byte with no carry between bytes, the stuffing and its
+    running count one; an 8-byte payload (the frames sent every cycle) written out."""
     n = len(data)
     head = _DATA_HEADERS.get((arbitration_id & 0x7FF) * 16 + n)
     if head is None:
         if n > 8:
             return frame_bits(arbitration_id, data)
         head = _data_header(arbitration_id, n)
-    bits, crc, entry, crc_tables = head
-    rows = _STUFF_ROWS
-    for table, byte in zip(crc_tables, data):
-        crc ^= table[byte]
-        entry = rows[(entry >> 3) + byte]
-        bits += entry & 7
-    entry = rows[(entry >> 3) + (crc >> 7)]
-    return bits + (entry & 7) + (_STUFF7_ROWS[(entry >> 11) * 128 + (crc & 0x7F)] & 7)
+    bits, crc, e, crc_tables = head
+    run = _STUFF_RUN
+    if n == 8:
+        d0, d1, d2, d3, d4, d5, d6, d7 = data
+        crc ^= _C7[d0] ^ _C6[d1] ^ _C5[d2] ^ _C4[d3] ^ _C3[d4] ^ _C2[d5] ^ _C1[d6] ^ _C0[d7]
+        e = run[run[run[run[run[run[run[run[e + d0] + d1] + d2] + d3] + d4] + d5] + d6] + d7]
+    else:
+        for table, byte in zip(crc_tables, data):
+            crc ^= table[byte]
+            e = run[e + byte]
+    e = run[e + (crc >> 7)]
+    return bits + ((e >> 8) & 31) + (_STUFF7_ROWS[(e >> 13) * 128 + (crc & 0x7F)] & 7)
 
 
 def message_bits(msg: can.Message, *, worst_case: bool = False) -> int:

@@ -95,9 +95,10 @@ def test_stuff_bits_match_the_rule_written_out(arb, data):
 
 
 @settings(max_examples=500, deadline=None)
-@given(ids11, payloads)
+@given(ids11, st.one_of(payloads, st.binary(min_size=8, max_size=8)))
 def test_the_data_frame_lookup_counts_what_the_general_path_counts(arb, data):
-    """The per-frame path of lock-step runs (the CRC a table a byte, no carry) is frame_bits bit for bit."""
+    """The per-frame path of lock-step runs (the CRC a table a byte, no carry; 8 bytes written out) is
+    frame_bits bit for bit."""
     body = base_frame_body(arb, data)
     wire = stuffed(body + bits_of(crc15_reference(body), 15))
     assert data_frame_bits(arb, data) == frame_bits(arb, data) == len(wire) + 13
