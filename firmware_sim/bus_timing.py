@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from itertools import repeat
+from operator import add
 from typing import Any
 
 import can
@@ -66,15 +68,25 @@ def _stuff_bit(state: int, bit: int) -> tuple[int, int]:
 
 def _stuff_table(width: int) -> tuple[int, ...]:
     """For every stuffing state and every ``width``-bit value (most significant first): the stuff bits it
-    needs times 16 plus the state after it."""
+    needs times 16 plus the state after it. Up to 4 bits one bit at a time, wider ones as their leading bits
+    followed by the last 4 (two lookups an entry: the import builds the 8-bit table in a millisecond)."""
     table = []
+    if width <= 4:
+        for state in range(10):
+            for bits in range(1 << width):
+                s, n = state, 0
+                for i in range(width - 1, -1, -1):
+                    s, k = _stuff_bit(s, (bits >> i) & 1)
+                    n += k
+                table.append(n * 16 + s)
+        return tuple(table)
+    lead_width = width - 4
+    lead, last = _stuff_table(lead_width), _stuff_table(4)
     for state in range(10):
         for bits in range(1 << width):
-            s, n = state, 0
-            for i in range(width - 1, -1, -1):
-                s, k = _stuff_bit(s, (bits >> i) & 1)
-                n += k
-            table.append(n * 16 + s)
+            e = lead[(state << lead_width) + (bits >> 4)]
+            f = last[(e & 15) * 16 + (bits & 15)]
+            table.append(((e >> 4) + (f >> 4)) * 16 + (f & 15))
     return tuple(table)
 
 
@@ -166,6 +178,80 @@ def frame_bits(
     return stuffed_bits + total + _TAIL_BITS
 
 
+def _crc15_after_zeros(crc: int, nbytes: int) -> int:
+    """The CRC-15 register ``crc`` after ``nbytes`` zero bytes more."""
+    for _ in range(nbytes):
+        crc = ((crc << 8) & 0x7FFF) ^ _CRC15[(crc >> 7) & 0xFF]
+    return crc
+
+
+# The CRC is linear: the register after a payload is the header's register carried through as many zero
+# bytes, XOR each byte's own effect at its distance from the end. _CRC15_AT[k][byte]: the register, from
+# 0, after ``byte`` and k zero bytes.
+_CRC15_AT = tuple(tuple(_crc15_after_zeros(_CRC15[b], k) for b in range(256)) for k in range(8))
+
+
+def _stuff_rows(table: tuple[int, ...], width: int) -> tuple[int, ...]:
+    """:func:`_stuff_table` ``table`` of ``width`` with each entry the next row's offset times 8 plus the stuff
+    bits (at most 2 per byte): ``entry = rows[(entry_before >> 3) + byte]`` walks the stuffing state machine one
+    lookup a byte."""
+    return tuple((e & 15) * (1 << width) * 8 + (e >> 4) for e in table)
+
+
+_STUFF7_ROWS = _stuff_rows(_STUFF7, 7)
+# The stuffing state machine over data bytes with the running count of stuff bits in the entry:
+# _STUFF_RUN[state * 8192 + total * 256 + byte] = next state * 8192 + (total + the byte's stuff bits) * 256, so
+# ``entry = _STUFF_RUN[entry + byte]`` is the whole step of a byte (total < 32: 8 bytes and a CRC need <= 20).
+def _stuff_run() -> tuple[int, ...]:
+    """:data:`_STUFF_RUN`, each state's row of 256 built once and shifted per running total (at C speed)."""
+    out: list[int] = []
+    for state in range(10):
+        row = [(e & 15) * 8192 + (e >> 4) * 256 for e in _STUFF[state * 256:(state + 1) * 256]]
+        for total in range(32):
+            out.extend(map(add, row, repeat(total * 256, 256)))
+    return tuple(out)
+
+
+_STUFF_RUN = _stuff_run()
+_C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7 = _CRC15_AT
+# 11-bit data frames by ID * 16 + length: (bits but the data's and CRC's stuff bits, the header's CRC register
+# carried through the data's length, stuffing entry after the header, the data's CRC tables in order)
+_DATA_HEADERS: dict[int, tuple[int, int, int, tuple[tuple[int, ...], ...]]] = {}
+
+
+def _data_header(arbitration_id: int, n: int) -> tuple[int, int, int, tuple[tuple[int, ...], ...]]:
+    nbits, crc, state, total = _header(arbitration_id, n, False, False)
+    head = (nbits + 8 * n + 15 + total + _TAIL_BITS, _crc15_after_zeros(crc, n), state * 8192,
+            _CRC15_AT[n - 1::-1] if n else ())
+    if len(_DATA_HEADERS) < _HEADERS_MAX:
+        _DATA_HEADERS[(arbitration_id & 0x7FF) * 16 + n] = head
+    return head
+
+
+def data_frame_bits(arbitration_id: int, data: bytes) -> int:
+    """:func:`frame_bits` of an 11-bit data frame of up to 8 bytes (what every frame of a lock-step run is),
+    the same count by table lookups: the CRC a lookup a byte with no carry between bytes, the stuffing and its
+    running count one; an 8-byte payload (the frames sent every cycle) written out."""
+    n = len(data)
+    head = _DATA_HEADERS.get((arbitration_id & 0x7FF) * 16 + n)
+    if head is None:
+        if n > 8:
+            return frame_bits(arbitration_id, data)
+        head = _data_header(arbitration_id, n)
+    bits, crc, e, crc_tables = head
+    run = _STUFF_RUN
+    if n == 8:
+        d0, d1, d2, d3, d4, d5, d6, d7 = data
+        crc ^= _C7[d0] ^ _C6[d1] ^ _C5[d2] ^ _C4[d3] ^ _C3[d4] ^ _C2[d5] ^ _C1[d6] ^ _C0[d7]
+        e = run[run[run[run[run[run[run[run[e + d0] + d1] + d2] + d3] + d4] + d5] + d6] + d7]
+    else:
+        for table, byte in zip(crc_tables, data):
+            crc ^= table[byte]
+            e = run[e + byte]
+    e = run[e + (crc >> 7)]
+    return bits + ((e >> 8) & 31) + (_STUFF7_ROWS[(e >> 13) * 128 + (crc & 0x7F)] & 7)
+
+
 def message_bits(msg: can.Message, *, worst_case: bool = False) -> int:
     """:func:`frame_bits` of a python-can message; an error frame counts :data:`ERROR_FRAME_BITS`."""
     if msg.is_error_frame:
@@ -214,7 +300,8 @@ class BusSchedule:
         self._pending: list[list[Any]] = []
         self._seq = 0
         self._free = -math.inf  # the bus is idle from this time on (it has been idle before the run)
-        self._current: list[Any] | None = None  # [end, deliver, args] of the frame on the wire
+        self._current: list[Any] | None = None  # the waiting frame's list above, now on the wire
+        self._end = -math.inf  # when the frame on the wire ends [s]
         self.busy = False
         # :meth:`next_event`, kept up to date by queue and step (the lock-step loop reads it many times a
         # cycle: an attribute, not a scan of the waiting frames)
@@ -235,6 +322,11 @@ class BusSchedule:
     def queue(self, ready: float, arbitration_id: int, bits: int, deliver: Callable[..., Any], *args: Any) -> None:
         """A frame of ``bits`` bits handed over at ``ready`` [s]; ``deliver(t, *args)`` runs when it has arrived
         at ``t``."""
+        self.queue_args(ready, arbitration_id, bits, deliver, args)
+
+    def queue_args(self, ready: float, arbitration_id: int, bits: int, deliver: Callable[..., Any],
+                   args: tuple[Any, ...]) -> None:
+        """:meth:`queue` with the arguments of ``deliver`` as one tuple (the per-frame path of :class:`QueuedIO`)."""
         self._seq += 1
         self._pending.append([ready, arbitration_id, self._seq, bits * self.bit_time, deliver, args])
         if self._current is None:
@@ -245,7 +337,7 @@ class BusSchedule:
     def _refresh(self) -> None:
         """Recompute :attr:`next_t` from the frame on the wire or the waiting frames."""
         if self._current is not None:
-            self.next_t = self._current[0]
+            self.next_t = self._end
             return
         pending = self._pending
         if not pending:
@@ -264,23 +356,32 @@ class BusSchedule:
         if cur is not None:
             self._current = None
             self.busy = False
-            end = self._free = cur[0]
-            self._refresh()
-            if cur[1] is not None:
+            end = self._free = self._end
+            pending = self._pending  # :meth:`_refresh` written out: this runs for every frame
+            if not pending:
+                self.next_t = math.inf
+            else:
+                first = pending[0][0] if len(pending) == 1 else min(f[0] for f in pending)
+                self.next_t = first if first > end else end
+            if cur[4] is not None:
                 self.sent += 1
-                cur[1](end, *cur[2])
+                cur[4](end, *cur[5])
             return
         start = self.next_t
         if start == math.inf:
             return
-        best = None
-        for f in self._pending:
-            if f[0] <= start and (best is None or f[1] < best[1] or (f[1] == best[1] and f[2] < best[2])):
-                best = f
-        assert best is not None
-        self._pending.remove(best)
-        self._current = [start + best[3], best[4], best[5]]
-        self.next_t = start + best[3]
+        pending = self._pending
+        if len(pending) == 1:  # the common case: one frame waits, and next_t is its start
+            best = pending.pop()
+        else:
+            best = None
+            for f in pending:
+                if f[0] <= start and (best is None or f[1] < best[1] or (f[1] == best[1] and f[2] < best[2])):
+                    best = f
+            assert best is not None
+            pending.remove(best)
+        end = self._end = self.next_t = start + best[3]
+        self._current = best
         self.busy = True
         self.busy_time += best[3]
         if best[4] is None:  # the foreign node offers its next frame a period after this one was due
@@ -295,7 +396,7 @@ class BusSchedule:
     def waiting(self) -> int:
         """Frames of ours queued or on the wire (the foreign load's are not counted)."""
         n = sum(1 for f in self._pending if f[4] is not None)
-        return n + (1 if self._current is not None and self._current[1] is not None else 0)
+        return n + (1 if self._current is not None and self._current[4] is not None else 0)
 
 
 class QueuedIO:
@@ -315,17 +416,19 @@ class QueuedIO:
         self.recv = io.recv
         self.stats = io.stats
         self.bus = io.bus
+        self._queue = schedule.queue_args
+        self._send = io.send
 
     def send(self, arbitration_id: int, data: bytes) -> bool:
         """Queue one classic 11-bit data frame at ``self.t``."""
         if type(data) is not bytes:
             data = bytes(data)  # the sender may reuse its buffer before the frame goes out
-        self.schedule.queue(self.t, arbitration_id, frame_bits(arbitration_id, data), self._deliver, arbitration_id,
-                            data)
+        self._queue(self.t, arbitration_id, data_frame_bits(arbitration_id, data), self._deliver,
+                    (arbitration_id, data))
         return True
 
     def _deliver(self, t: float, arbitration_id: int, data: bytes) -> None:
-        self.io.send(arbitration_id, data)
+        self._send(arbitration_id, data)
         if self.arrived is not None:
             self.arrived(t)
 
