@@ -17,6 +17,7 @@ from hil.protocol import (
     crc8_sae_j1850,
     default_codec,
 )
+from hil.protocol.codec import as_tuple
 
 codec = default_codec()
 i24 = st.integers(-(2**23), 2**23 - 1)
@@ -204,3 +205,31 @@ def test_the_generated_decoder_reads_every_signal_as_cantools_does(arb, payload)
             continue
         field = "".join("_" + ch.lower() if ch.isupper() else ch for ch in name).lstrip("_")
         assert getattr(rec, field) == value, name  # bit for bit: the same float
+
+
+@given(st.one_of(encoder_samples, commands, statuses))
+def test_the_values_encoder_writes_the_bytes_the_record_encoder_writes(rec):
+    arb, encode_values = codec.values_encoder(type(rec))
+    assert (arb, encode_values(*as_tuple(rec))) == codec.encode(rec)
+
+
+@given(st.one_of(encoder_samples, commands, statuses, heartbeats))
+def test_a_decoded_record_is_an_ordinary_record(rec):
+    """Built by setting its slots, it still equals, hashes and prints as one built by its constructor."""
+    out = codec.decode(*codec.encode(rec))
+    same = type(out)(*as_tuple(out))
+    assert out == same and hash(out) == hash(same) and repr(out) == repr(same)
+    with pytest.raises(AttributeError):
+        out.counter = 1  # type: ignore[misc]  # still frozen
+
+
+@pytest.mark.parametrize("bad", [None, "1.0", 1j, [1.0]])
+def test_values_that_are_not_numbers_are_refused_with_a_reason(bad):
+    _, encode_values = codec.values_encoder(MotorCommand)
+    for values in ((bad, True, 0, 0), (0.0, True, bad, 0)):
+        with pytest.raises(ProtocolError) as err:
+            encode_values(*values)
+        assert err.value.reason == "bad_value"
+        assert ("Voltage" if values[0] is bad else "Counter") in str(err.value)
+    with pytest.raises(ProtocolError, match=r"MotorCommand\.SampleRef"):
+        codec.encode(MotorCommand(0.0, True, 0, 256))

@@ -189,28 +189,33 @@ class _MessageCodec:
         return crc8_sae_j1850((word & self.crc_clear).to_bytes(self.length, "little"), register=self.crc_register)
 
     def source(self) -> str:
-        """Python source of this message's ``encode(rec) -> bytes`` and ``decode(data) -> record``.
+        """Python source of this message's ``encode(rec) -> bytes``, ``encode_values(*fields) -> bytes`` (the
+        same without a record: a sender's hot path) and ``decode(data) -> record``.
 
-        Generated from the layout: every start bit, mask, scale, offset and limit is a literal, the CRC
-        is a table walk over the payload bytes, inline. Nothing in it is written by hand per message.
+        Generated from the layout: every start bit, mask, scale, offset and limit is a literal; the range
+        checks of all signals are one chained comparison (a value that cannot be compared, or any out of
+        range, goes to ``refuse``, which names the first bad signal); the CRC is one nested table walk over
+        the payload's bytes; the record is built by setting its slots. Nothing in it is written by hand
+        per message.
         """
-        enc = ["def encode(rec):"]
-        parts = []
-        for n, (attr, f) in enumerate(self.layout):
-            lo, hi = repr(f.minimum), repr(f.maximum)
-            enc += [f"    v{n} = rec.{attr}",
-                    f"    if not (isinstance(v{n}, (int, float)) and {lo} <= v{n} <= {hi}):",
-                    f"        raise ProtocolError({self.name + '.' + f.name + ': '!r} + repr(v{n})"
-                    f" + {f' is outside [{f.minimum:g}, {f.maximum:g}]'!r}, 'bad_value')"]
+        values = [f"v{n}" for n in range(len(self.layout))]
+        checks, parts = [], []
+        for n, (_attr, f) in enumerate(self.layout):
+            checks.append(f"{f.minimum!r} <= v{n} <= {f.maximum!r}")
             # an offset of 0 and a start of 0 are left out (x - 0.0 is x, for -0.0 too; << 0 is nothing)
             shifted = f"v{n} - {f.offset!r}" if f.offset != 0 else f"v{n}"
             raw = f"int(v{n})" if f.integer else f"round(({shifted}) / {f.scale!r})"
             parts.append(f"(({raw} & {f.mask:#x}) << {f.start})" if f.start else f"({raw} & {f.mask:#x})")
-        enc.append(f"    word = {' | '.join(parts) or '0'}")
+        args = ", ".join(values) + ("," if len(values) == 1 else "")
+        body = ["    try:", f"        ok = {' and '.join(checks) or 'True'}", "    except TypeError:",
+                "        ok = False", "    if not ok:", f"        refuse(({args}))",
+                f"    word = {' | '.join(parts) or '0'}"]
         if self.crc is not None:
-            enc += self._crc_lines("word", "c")
-            enc.append(f"    word |= c << {self.crc.start}")
-        enc.append(f"    return word.to_bytes({self.length}, 'little')")
+            body += [f"    p = word.to_bytes({self.length}, 'little')",
+                     f"    word |= ({self._crc_expr('p')}) << {self.crc.start}"]
+        body.append(f"    return word.to_bytes({self.length}, 'little')")
+        enc = ["def encode(rec):"] + [f"    v{n} = rec.{attr}" for n, (attr, _f) in enumerate(self.layout)] + body
+        enc_values = [f"def encode_values({', '.join(values)}):", *body]
 
         dec = ["def decode(data):",
                f"    if len(data) != {self.length}:",
@@ -218,8 +223,7 @@ class _MessageCodec:
                f" + {f', expected {self.length}'!r}, 'bad_length')",
                "    word = int.from_bytes(data, 'little')"]
         if self.crc is not None:
-            dec += self._crc_lines("word", "c")
-            dec += [f"    if (word >> {self.crc.start}) & {self.crc.mask:#x} != c:",
+            dec += [f"    if (word >> {self.crc.start}) & {self.crc.mask:#x} != {self._crc_expr('data')}:",
                     f"        raise ProtocolError({f'{self.name} (0x{self.frame_id:03X}): CRC mismatch'!r}, 'bad_crc')"]
         args: list[str] = []
         for n, (attr, f) in enumerate(self.layout):
@@ -235,22 +239,41 @@ class _MessageCodec:
                             f"r{n} * {f.scale!r} + {f.offset!r}")
         for index, value in self.fixed_args:
             args.insert(index, repr(value))
-        dec.append(f"    return record({', '.join(args)})")
-        return "\n".join(enc + dec) + "\n"
+        # the record's slots set straight (its frozen __init__ sets each through object.__setattr__)
+        dec.append("    rec = new(record)")
+        dec += [f"    set{i}(rec, {a})" for i, a in enumerate(args)]
+        dec.append("    return rec")
+        return "\n".join(enc + enc_values + dec) + "\n"
 
-    def _crc_lines(self, word: str, out: str) -> list[str]:
-        """Source lines that set ``out`` to :meth:`crc_of` of the payload ``word``: the register starts after
-        the ID bytes and walks the payload's bytes in a loop (measured here: faster than the walk unrolled
-        into indexed lookups, and than a 64 K-entry table taking two bytes a lookup)."""
+    def _crc_expr(self, payload: str) -> str:
+        """An expression for :meth:`crc_of` of the bytes ``payload`` (the CRC field's bits are masked out
+        here, so ``payload`` may hold them): the register starts after the ID bytes and walks the bytes as
+        one nested lookup, a byte wholly inside the CRC field fed as 0 without reading it (measured here
+        three times faster than a loop over ``to_bytes``)."""
         assert self.crc is not None
-        clear = self.crc_clear & ((1 << 8 * self.length) - 1)
-        return [f"    r = {self.crc_register}",
-                f"    for b in ({word} & {clear:#x}).to_bytes({self.length}, 'little'):",
-                "        r = table[r ^ b]", f"    {out} = r ^ 0xFF"]
+        expr = str(self.crc_register)
+        for i in range(self.length):
+            keep = (self.crc_clear >> 8 * i) & 0xFF
+            byte = "" if keep == 0 else f" ^ {payload}[{i}]" if keep == 0xFF else f" ^ ({payload}[{i}] & {keep:#x})"
+            expr = f"table[{expr}{byte}]"
+        return f"{expr} ^ 0xFF"
+
+    def refuse(self, values: tuple) -> None:
+        """Raise :class:`ProtocolError` (``bad_value``) naming the first value of ``values`` (the layout's
+        order) that is not a number inside its signal's range."""
+        for v, (_attr, f) in zip(values, self.layout):
+            if not (isinstance(v, (int, float)) and f.minimum <= v <= f.maximum):
+                raise ProtocolError(f"{self.name}.{f.name}: {v!r} is outside [{f.minimum:g}, {f.maximum:g}]",
+                                    "bad_value")
+        raise ProtocolError(f"{self.name}: values {values!r} refused", "bad_value")  # pragma: no cover
 
     def _compile(self) -> tuple[Callable[[Record], bytes], Callable[[bytes | bytearray], Record]]:
-        namespace: dict[str, object] = {"ProtocolError": ProtocolError, "record": self.record, "table": _CRC_TABLE}
+        names = [f.name for f in fields(self.record)]
+        namespace: dict[str, object] = {"ProtocolError": ProtocolError, "record": self.record, "table": _CRC_TABLE,
+                                        "refuse": self.refuse, "new": object.__new__}
+        namespace.update({f"set{i}": getattr(self.record, name).__set__ for i, name in enumerate(names)})
         exec(compile(self.source(), f"<codec {self.name}>", "exec"), namespace)
+        self.encode_values: Callable[..., bytes] = namespace["encode_values"]  # type: ignore[assignment]
         return namespace["encode"], namespace["decode"]  # type: ignore[return-value]
 
 
@@ -321,6 +344,12 @@ class Codec:
         looked up once for a sender's hot path; ``encode`` raises as :meth:`encode` does."""
         mc = self._by_type[record_type]
         return mc.frame_id, mc.encode
+
+    def values_encoder(self, record_type: type) -> tuple[int, Callable[..., bytes]]:
+        """As :meth:`encoder`, with ``encode(*fields) -> payload`` taking the record's fields in their order
+        (no record built: a sender's hot path); ``encode`` raises as :meth:`encode` does."""
+        mc = self._by_type[record_type]
+        return mc.frame_id, mc.encode_values
 
     def crc_bits(self, arbitration_id: int) -> range:
         """The payload bit positions (little-endian bit numbering) of a message's CRC field; empty without one."""
