@@ -18,6 +18,7 @@ from typing import Any
 
 from hil.control.angles import wrap_angle
 from hil.control.interfaces import Reading
+from hil.errors import ProtocolError
 from hil.params import Encoders
 from hil.protocol import (
     DROP_REASONS,
@@ -27,7 +28,6 @@ from hil.protocol import (
     Heartbeat,
     MotorCommand,
     RollingCounter,
-    next_counter,
 )
 from hil.transport import FrameIO, describe_error_frame
 
@@ -79,74 +79,108 @@ class RigInterface:
         self.heartbeats: dict[str, float] = {}
         self._io_faults = 0
         self.tx_failures_in_row = 0
-        self._command_id, self._encode_command = codec.encoder(MotorCommand)
+        # the hot path's codec entries, looked up once: the command's fields straight to bytes, the sample's
+        # decoder (both raise ProtocolError, a ValueError, as encode and decode do)
+        self._command_id, self._encode_command = codec.values_encoder(MotorCommand)
+        self._command_modulo = 1 << codec.signal_bits("MotorCommand", "Counter")
+        self._sample_id, self._decode_sample = codec.encoder(EncoderSample)[0], codec.decoder(EncoderSample)
+        # every frame received by now in one call (FrameIO.drain; recv until None for an io without it)
+        self._drain = getattr(io, "drain", None) or self._recv_all
 
     def read(self, now: float) -> Reading:
-        """Drain the bus at ``now``; the newest accepted encoder sample and the latest status."""
-        r = Reading()
-        recv, classify, observer = self.io.recv, self.codec.classify, self.observer
-        while (frame := recv(0.0)) is not None:
-            rec, reason = classify(frame)
-            if observer is not None:
-                observer(reason if rec is None else self._names[frame.arbitration_id], rec, frame.timestamp)
-            if rec is None:
-                self.rx[reason] += 1
-                if reason == "error_frame":
-                    r.bus_errors += 1
-                    r.bus_error_text, off = describe_error_frame(frame)
-                    r.bus_off = r.bus_off or off
-                continue
-            if isinstance(rec, EncoderSample):
-                verdict = self.sample_counter.check(rec.counter)
-                if verdict != "ok":
-                    # a repeat or a late frame (duplicated, reordered, stale) or a jump (a corrupted
-                    # counter, a restarted node): drop it; the counter follows a jump, so one bad
-                    # counter costs one sample
-                    self.rx["counter_jump" if verdict == "jump" else "stale_sample"] += 1
+        """Drain the bus at ``now``; the newest accepted encoder sample and the latest status.
+
+        An EncoderSample data frame is decoded here straight (the codec's ``classify`` for it, written
+        out: one a cycle); every other frame goes through ``classify``. A new :class:`Reading` each call,
+        built once at the end: the controller may keep the last one.
+        """
+        sample = sample_time = None
+        samples_new = foreign = bus_errors = 0
+        bus_off = False
+        bus_error_text = ""
+        frames = self._drain()
+        if frames:
+            rx, observer, sample_id, decode_sample = self.rx, self.observer, self._sample_id, self._decode_sample
+            for frame in frames:
+                if frame.arbitration_id == sample_id and not (frame.is_error_frame or frame.is_remote_frame
+                                                              or frame.is_extended_id):
+                    try:
+                        rec = decode_sample(frame.data)
+                    except ProtocolError as err:
+                        rec, reason = None, err.reason
+                    else:
+                        reason = "ok"
+                else:
+                    rec, reason = self.codec.classify(frame)
+                if observer is not None:
+                    observer(reason if rec is None else self._names[frame.arbitration_id], rec, frame.timestamp)
+                if rec is None:
+                    rx[reason] += 1
+                    if reason == "error_frame":
+                        bus_errors += 1
+                        bus_error_text, off = describe_error_frame(frame)
+                        bus_off = bus_off or off
                     continue
-                self.rx["EncoderSample"] += 1
-                r.sample = rec
-                r.sample_time = frame.timestamp
-                r.samples_new += 1
-            elif isinstance(rec, DriverStatus):
-                self.rx["DriverStatus"] += 1
-                self.status, self.status_time = rec, frame.timestamp
-            elif isinstance(rec, Heartbeat):
-                self.rx[f"Heartbeat_{rec.node}"] += 1
-                self.heartbeats[rec.node] = frame.timestamp
-            elif isinstance(rec, MotorCommand):
-                self.rx["foreign_command"] += 1
-                r.foreign_commands += 1
-        faults = self.io.stats["rx_fault"]
+                kind = type(rec)
+                if kind is EncoderSample:
+                    verdict = self.sample_counter.check(rec.counter)
+                    if verdict != "ok":
+                        # a repeat or a late frame (duplicated, reordered, stale) or a jump (a corrupted
+                        # counter, a restarted node): drop it; the counter follows a jump, so one bad
+                        # counter costs one sample
+                        rx["counter_jump" if verdict == "jump" else "stale_sample"] += 1
+                        continue
+                    rx["EncoderSample"] += 1
+                    sample = rec
+                    sample_time = frame.timestamp
+                    samples_new += 1
+                elif kind is DriverStatus:
+                    rx["DriverStatus"] += 1
+                    self.status, self.status_time = rec, frame.timestamp
+                elif kind is Heartbeat:
+                    rx[f"Heartbeat_{rec.node}"] += 1
+                    self.heartbeats[rec.node] = frame.timestamp
+                elif kind is MotorCommand:
+                    rx["foreign_command"] += 1
+                    foreign += 1
+        io = self.io
+        faults = io.stats.get("rx_fault", 0)
         if faults > self._io_faults:
-            r.bus_errors += faults - self._io_faults
-            r.bus_error_text = self.io.last_error or "receive failed"
-        self._io_faults = faults
-        r.tx_failures_in_row = self.tx_failures_in_row
-        if self.tx_failures_in_row:
-            r.tx_error_text = self.io.last_tx_error or "send failed"
-        if r.sample is not None:
-            r.theta, r.x = calibrate(self.enc, r.sample)
-            self.last_sample, self.last_sample_time = r.sample, r.sample_time
-        r.samples_lost = self.sample_counter.lost
-        r.last_sample_time = self.last_sample_time
-        r.status, r.status_time = self.status, self.status_time
-        r.heartbeats = self.heartbeats
-        return r
+            bus_errors += faults - self._io_faults
+            bus_error_text = io.last_error or "receive failed"
+            self._io_faults = faults
+        tx_failures = self.tx_failures_in_row
+        theta = x = 0.0
+        if sample is not None:
+            theta, x = calibrate(self.enc, sample)
+            self.last_sample, self.last_sample_time = sample, sample_time
+        return Reading(sample=sample, theta=theta, x=x, sample_time=sample_time,
+                       last_sample_time=self.last_sample_time, samples_new=samples_new,
+                       samples_lost=self.sample_counter.lost, status=self.status, status_time=self.status_time,
+                       foreign_commands=foreign, bus_errors=bus_errors, bus_off=bus_off,
+                       bus_error_text=bus_error_text, tx_failures_in_row=tx_failures,
+                       tx_error_text=(io.last_tx_error or "send failed") if tx_failures else "",
+                       heartbeats=self.heartbeats)
 
     def write(self, now: float, voltage: float, enable: bool, sample_ref: int = 0) -> bool:
         """Send one MotorCommand; a value the codec refuses becomes 0 V / disable. False if not sent."""
-        cmd = MotorCommand(round(voltage, 3), enable, self.command_counter, sample_ref)
+        counter = self.command_counter
         try:
-            data = self._encode_command(cmd)
+            data = self._encode_command(round(voltage, 3), enable, counter, sample_ref)
         except ValueError:
             self.tx["refused_value"] += 1
-            data = self._encode_command(MotorCommand(0.0, False, self.command_counter, sample_ref))
-        self.command_counter = next_counter(self.command_counter, 4)
+            data = self._encode_command(0.0, False, counter, sample_ref)
+        self.command_counter = (counter + 1) % self._command_modulo  # next_counter, its width from the DBC
         ok = self.io.send(self._command_id, data)
         self.tx_failures_in_row = 0 if ok else self.tx_failures_in_row + 1
         self.tx["MotorCommand" if ok else "MotorCommand_failed"] += 1
         return ok
+
+    def _recv_all(self) -> list:
+        out = []
+        while (frame := self.io.recv(0.0)) is not None:
+            out.append(frame)
+        return out
 
     def send_heartbeat(self, rec: Heartbeat) -> None:
         """Send the controller's heartbeat."""

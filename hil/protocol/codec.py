@@ -345,6 +345,11 @@ class Codec:
         mc = self._by_type[record_type]
         return mc.frame_id, mc.encode
 
+    def decoder(self, record_type: type) -> Callable[[bytes | bytearray], Record]:
+        """``decode(payload) -> record`` of a record type with one message (not Heartbeat), for a receiver's
+        hot path: :meth:`decode` without the ID's look-up; raises :class:`ProtocolError` as it does."""
+        return self._by_type[record_type].decode
+
     def values_encoder(self, record_type: type) -> tuple[int, Callable[..., bytes]]:
         """As :meth:`encoder`, with ``encode(*fields) -> payload`` taking the record's fields in their order
         (no record built: a sender's hot path); ``encode`` raises as :meth:`encode` does."""

@@ -35,7 +35,8 @@ class RollingCounter:
 
     def check(self, value: int) -> str:
         """``ok``, ``repeat``, ``late`` or ``jump``; on ``ok`` the counter is taken and lost frames added up."""
-        step = self.advance(value)
+        last = self.last  # advance(), written out: every received frame comes here
+        step = 1 if last is None else (value - last) % (1 << self.bits)
         if step == 0:
             return "repeat"
         if step > self.max_gap:

@@ -107,6 +107,7 @@ class FrameIO:
         self._sent_ids: set[int] = set()  # only frames on these IDs can be our own echoes
         # hil-inproc hands a bus its own frames only with receive_own_messages: no echo to watch for
         self._echoes = not isinstance(bus, InProcessBus) or bus.receive_own_messages
+        self._inproc = type(bus) is InProcessBus  # drain() may take its queue straight
         self.stats: Counter[str] = Counter()
         self.last_error: str | None = None
         self.last_tx_error: str | None = None
@@ -198,6 +199,48 @@ class FrameIO:
         if self.listener is not None:
             self.listener.on_message_received(msg)
         return msg
+
+    def drain(self) -> list[can.Message]:
+        """Every frame received by now, oldest first: what :meth:`recv` with timeout 0 returns one call at a
+        time until it returns None, filtered, counted and stamped the same, in one call (a cycle's read).
+
+        On hil-inproc without bus filters, backend stamps or a listener the frames are taken straight off
+        the bus's queue (no call per frame, none for the empty queue at the end); else through :meth:`recv`.
+        """
+        bus = self.bus
+        if not self._inproc or bus._filters is not None or self._backend_offset is not None \
+                or self._bus_time_offset is not None or self.listener is not None:
+            out = []
+            while (msg := self.recv(0.0)) is not None:
+                out.append(msg)
+            return out
+        queue = bus._queue
+        if not queue:
+            if bus._is_shutdown:  # recv's error, counted as recv counts it
+                self.recv(0.0)
+            return []
+        out = []
+        stats, accept, sent_ids, time_source = self.stats, self.accept_ids, self._sent_ids, self._time_source
+        while queue:
+            try:
+                msg = queue.popleft()
+            except IndexError:  # another thread took it
+                break
+            if not msg.is_error_frame:
+                arb = msg.arbitration_id
+                if accept is not None and arb not in accept:
+                    stats["rx_filtered"] += 1
+                    continue
+                if arb in sent_ids and (arb, bytes(msg.data)) in self._sent_recently:
+                    stats["rx_own_echo"] += 1
+                    continue
+            stats["rx"] += 1  # recv's bookkeeping, for a FrameIO without backend stamps or a listener
+            if msg.is_error_frame:
+                stats["rx_error_frames"] += 1
+            if time_source is not None:
+                msg.timestamp = time_source()
+            out.append(msg)
+        return out
 
     def state(self) -> str:
         """The bus state as python-can reports it (``active``, ``passive``, ``error``/bus-off)."""
