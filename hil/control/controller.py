@@ -52,6 +52,12 @@ class Mode(enum.IntEnum):
     SWING_UP = 6  # the heartbeat says ACTIVE: the motor is driven
 
 
+# the modes as module constants: the hot path compares against them every cycle (a global, not a class lookup)
+_IDLE, _ARMED, _BALANCING, _STOPPED, _FAULT, _SWING_UP = (Mode.IDLE, Mode.ARMED, Mode.BALANCING, Mode.STOPPED,
+                                                          Mode.FAULT, Mode.SWING_UP)
+_HALTED = (Mode.FAULT, Mode.STOPPED)  # supervision has nothing to check
+
+
 @dataclass(frozen=True)
 class Supervision:
     """Supervision settings [rad, m, s]; ``max_bus_errors`` per run before a safe stop."""
@@ -213,48 +219,49 @@ class Controller:
     def supervise(self, t: float, r: Reading) -> None:
         """Check limits, freshness, driver and bus; move the state machine. Pure bookkeeping."""
         self.bus_errors += r.bus_errors
-        if self.mode == Mode.FAULT:
+        if self.mode == _FAULT:
             self._try_recover(t)
-        if self.mode in (Mode.FAULT, Mode.STOPPED):
+        mode, sup = self.mode, self.sup
+        if mode in _HALTED:
             return
         if r.bus_off:
             self._fault(t, f"bus-off ({r.bus_error_text})")
             return
-        if r.tx_failures_in_row >= self.sup.max_tx_failures:
+        if r.tx_failures_in_row >= sup.max_tx_failures:
             self._fault(t, f"cannot send on the bus ({r.tx_failures_in_row} commands in a row failed; "
                            f"{r.tx_error_text or 'no error text'})")
             return
         if r.foreign_commands:
             self._fault(t, f"foreign node sending on the motor command ID ({r.foreign_commands} frames)")
             return
-        if self.bus_errors > self.sup.max_bus_errors:
+        if self.bus_errors > sup.max_bus_errors:
             self._fault(t, f"bus errors ({self.bus_errors}; last: {r.bus_error_text or 'error frames'})")
             return
         # stale: no new sample for stale_time AND for stale_cycles cycles actually run. The second
         # condition keeps a stall of this process (cycles not run) from passing for a dead encoder.
         # a cycle counts as waited for a sample only if it came at least half a period after the last one:
         # cycles a late loop runs back to back to catch up gave the sender no time to send
-        waited = self._prev_cycle_t is None or t - self._prev_cycle_t >= 0.5 * self.design.dt
+        prev = self._prev_cycle_t
         self._prev_cycle_t = t
         if self.sample_ok:
             self.cycles_without_sample = 0
-        elif waited:
+        elif prev is None or t - prev >= 0.5 * self.design.dt:  # waited
             self.cycles_without_sample += 1
-        fresh = self.last_good_time is not None and (
-            t - self.last_good_time <= self.sup.stale_time or self.cycles_without_sample < self.sup.stale_cycles)
-        if self.mode == Mode.IDLE:
+        last_good = self.last_good_time
+        fresh = last_good is not None and (
+            t - last_good <= sup.stale_time or self.cycles_without_sample < sup.stale_cycles)
+        if mode == _IDLE:
             if fresh and self.auto_arm:
                 self.mode = Mode.ARMED
             return
         if not fresh:
-            age = math.inf if self.last_good_time is None else t - self.last_good_time
-            self._fault(t, f"encoder data stale ({age * 1e3:.1f} ms > {self.sup.stale_time * 1e3:.0f} ms)", "stale")
+            age = math.inf if last_good is None else t - last_good
+            self._fault(t, f"encoder data stale ({age * 1e3:.1f} ms > {sup.stale_time * 1e3:.0f} ms)", "stale")
             return
-        if (self.mode == Mode.SWING_UP or (self.mode == Mode.ARMED and self.swing is not None)) \
-                and self._supervise_swing(t, r):
+        if (mode == _SWING_UP or (mode == _ARMED and self.swing is not None)) and self._supervise_swing(t, r):
             return
         theta, theta_dot, x, _ = self.estimator.state
-        if self.mode == Mode.ARMED:
+        if self.mode == _ARMED:
             # Outside the catch angle the linear filter means nothing: restart it from each sample.
             # Inside, let it run catch_dwell seconds (velocities converge) before taking over, and take over
             # only inside the design's catch region (angle and rate) when it has one.
@@ -277,13 +284,17 @@ class Controller:
             return
         if self.sample_ok:
             theta, x = r.theta, r.x
-        if abs(theta) > self.sup.theta_max and self.swing is not None:
-            self._fell(t, f"fell: |theta| = {abs(theta):.3f} rad > {self.sup.theta_max} rad")
-        elif abs(theta) > self.sup.theta_max:
-            self._fault(t, f"angle limit: |theta| = {abs(theta):.3f} rad > {self.sup.theta_max} rad", "limit")
-        elif abs(x) > self.sup.x_max:
-            self._fault(t, f"cart limit: |x| = {abs(x):.3f} m > {self.sup.x_max} m", "limit")
-        elif r.status is not None and (r.status.fault_latched or r.status.watchdog_tripped) and \
+        status = r.status
+        if -sup.theta_max <= theta <= sup.theta_max and -sup.x_max <= x <= sup.x_max and \
+                (status is None or not (status.fault_latched or status.watchdog_tripped)):
+            return  # nothing is wrong: the checks below, inside out (a NaN angle or position goes on to them)
+        if abs(theta) > sup.theta_max and self.swing is not None:
+            self._fell(t, f"fell: |theta| = {abs(theta):.3f} rad > {sup.theta_max} rad")
+        elif abs(theta) > sup.theta_max:
+            self._fault(t, f"angle limit: |theta| = {abs(theta):.3f} rad > {sup.theta_max} rad", "limit")
+        elif abs(x) > sup.x_max:
+            self._fault(t, f"cart limit: |x| = {abs(x):.3f} m > {sup.x_max} m", "limit")
+        elif status is not None and (status.fault_latched or status.watchdog_tripped) and \
                 self.balance_start is not None and r.status_time is not None and r.status_time > self.balance_start:
             self._fault(t, "motor driver reports " + ("a fault" if r.status.fault_latched else "a watchdog trip"))
 
@@ -423,21 +434,24 @@ class Controller:
         (at 0.5 m/s that is 0.5 mm, thousands of the quantisation-level sigmas). Only
         ``max_gated_in_row`` in a row: a real disturbance keeps disagreeing and is then believed.
         """
-        running = self.mode == Mode.BALANCING or (self.mode == Mode.ARMED and self.in_catch_since is not None)
+        mode = self.mode
+        running = mode == _BALANCING or (mode == _ARMED and self.in_catch_since is not None)
         if self._resync and r.sample is not None:
             self._resync = False
             return True
-        if not running or not self.estimator.initialised:
+        est = self.estimator
+        if not running or not est.initialised:
             return True
-        th, th_dot, x, x_dot = self.estimator.state
-        s_th, s_x = self.estimator.innovation_sigma()
-        k, sup = self.sup.innovation_gate, self.sup
+        th, th_dot, x, x_dot = est.state
+        s_th, s_x = est.innovation_sigma()
+        sup = self.sup
+        k = sup.innovation_gate
         # timing allowance: a period, plus the sample's age (a frame queued through a stall of this process
         # measures the state of then, not of the prediction's now)
         lag = self.design.dt + (max(0.0, now - r.sample_time) if now is not None and r.sample_time is not None else 0)
         far = abs(r.theta - th) > k * s_th + abs(th_dot) * lag + sup.theta_margin or \
             abs(r.x - x) > k * s_x + abs(x_dot) * lag + sup.x_margin
-        if far and self._gated_in_row < self.sup.max_gated_in_row:
+        if far and self._gated_in_row < sup.max_gated_in_row:
             self._gated_in_row += 1
             self.gated += 1
             return False
@@ -450,32 +464,37 @@ class Controller:
         Plausible: within the physics bound of the last accepted sample (:class:`SampleGate`) and, while
         balancing, within the innovation gate of the filter's prediction.
         """
+        sample, est = r.sample, self.estimator
+        if sample is None:  # nothing to judge: a predict-only step
+            self.sample_ok = False
+            est.skip_update()
+            return
         t = r.sample_time if r.sample_time is not None else 0.0
-        if r.sample is not None and self.mode == Mode.BALANCING and self.estimator.initialised:
-            x_hat = self.estimator.state
-            self._stuck = self.innovations.add(r.theta, r.x, r.theta - x_hat[0], r.x - x_hat[2],
-                                               self.estimator.innovation_nis(r.theta, r.x),
-                                               self.sup.force_per_volt * self.u, self.estimator.innovation_sigma())
-        self.sample_ok = r.sample is not None and self._innovation_gate(r, now) and self.gate.accept(t, r.theta, r.x)
-        if self.sample_ok and self.observer is not None:
+        theta, x = r.theta, r.x
+        if self.mode == _BALANCING and est.initialised:
+            x_hat = est.state
+            self._stuck = self.innovations.add(theta, x, theta - x_hat[0], x - x_hat[2], est.innovation_nis(theta, x),
+                                               self.sup.force_per_volt * self.u, est.innovation_sigma())
+        self.sample_ok = ok = self._innovation_gate(r, now) and self.gate.accept(t, theta, x)
+        if ok and self.observer is not None:
             self._observe(r)
-        if self.sample_ok and self.mode == Mode.SWING_UP and self.in_catch_since is None:
+        if ok and self.mode == _SWING_UP and self.in_catch_since is None:
             # swinging far from upright the linear filter means nothing: it is seeded at the catch
-            self.last_sample_ref = r.sample.counter
+            self.last_sample_ref = sample.counter
             self.last_good_time = r.sample_time
-        elif self.sample_ok:
-            self.estimator.update(r.theta, r.x)
-            self.last_sample_ref = r.sample.counter
+        elif ok:
+            est.update(theta, x)
+            self.last_sample_ref = sample.counter
             self.last_good_time = r.sample_time
         else:
-            self.estimator.skip_update()
+            est.skip_update()
 
     @property
     def state(self) -> tuple[float, float, float, float]:
         """The estimate the controller acts on: (theta [rad], theta_dot [rad/s], x [m], x_dot [m/s]). While
         swinging that is the full-circle observer's (theta over the full circle, pi hanging), else the
         Kalman filter's (theta wrapped to the nearest upright)."""
-        if self.mode == Mode.SWING_UP and self.observer is not None:
+        if self.mode == _SWING_UP and self.observer is not None:
             o = self.observer
             return o.theta, o.theta_dot, o.x, o.x_dot
         return self.estimator.state
@@ -483,11 +502,12 @@ class Controller:
     def control(self) -> Command:
         """u = -K x_hat, clamped to the driver limit, in BALANCING; the energy law in SWING_UP; 0 V, disabled
         otherwise."""
-        if self.mode == Mode.SWING_UP and self.swing is not None and self.observer is not None:
+        mode = self.mode
+        if mode == _SWING_UP and self.swing is not None and self.observer is not None:
             o = self.observer
             self.u = self.swing.command(o.theta, o.theta_dot, o.x, o.x_dot)
             return Command(self.u, True, self.last_sample_ref)
-        if self.mode != Mode.BALANCING:
+        if mode != _BALANCING:
             self.u = 0.0
             return Command(0.0, False, self.last_sample_ref)
         x0, x1, x2, x3 = self.estimator.state
@@ -518,7 +538,7 @@ class Controller:
         """Time update of the estimator with the input that was applied; none while swinging outside the
         catch region (the filter is seeded there: predicting the upright model through a swing of seconds
         grows its covariance to a rank-one matrix whose next update cannot be inverted)."""
-        if self.mode == Mode.SWING_UP and self.in_catch_since is None:
+        if self.mode == _SWING_UP and self.in_catch_since is None:
             return
         self.estimator.predict(self.u)
 
@@ -530,17 +550,17 @@ class Controller:
         gated away. Returns the extra steps taken (at most ``max_steps``; longer gaps are stale data).
         """
         last, self._last_t = self._last_t, t
-        swinging = self.mode == Mode.SWING_UP and self.in_catch_since is None  # no filter there: see finish
-        if last is None or not self.estimator.initialised or swinging:
-            return 0
+        if last is None or not self.estimator.initialised or (self.mode == _SWING_UP and self.in_catch_since is None):
+            return 0  # (swinging: no filter there, see finish)
         steps = min(max_steps, round((t - last) / dt) - 1)
-        for _ in range(max(0, steps)):
+        if steps <= 0:  # the usual cycle, one period after the last
+            return 0
+        for _ in range(steps):
             self.estimator.predict(self.u)
-        if steps > 0:
-            # after missed periods the prediction is the least sure it gets (and a simulated rig may have
-            # paused through the same stall): the next sample is not innovation-gated, only plausibility-checked
-            self._resync = True
-        return max(0, steps)
+        # after missed periods the prediction is the least sure it gets (and a simulated rig may have
+        # paused through the same stall): the next sample is not innovation-gated, only plausibility-checked
+        self._resync = True
+        return steps
 
     def update(self, t: float, dt: float, r: Reading, read_time: float = 0.0,
                timer: Callable[[], float] | None = None, started: float | None = None) -> Command:

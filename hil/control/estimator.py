@@ -89,6 +89,7 @@ class StateEstimator:
         self.disturbance = 0.0  # the estimated force on the cart [N] (0 without an observer)
         self.transient = transient
         self._full_left = 0
+        self._float_steady = False  # the steady float steps run (set at the hand-over)
         self.initialised = False
         self.state: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # the present estimate
         self.nis = 0.0
@@ -108,12 +109,26 @@ class StateEstimator:
         self.kf.P = self._P0.copy()
         self._xs = None
         self._full_left = self.transient
+        self._float_steady = False
         self.initialised = True
         self.nis = 0.0
         self._snapshot()
 
     def update(self, theta: float, x: float) -> None:
         """Measurement update with theta [rad], x [m]."""
+        if self._float_steady and self.initialised:  # steady, in floats: every cycle once converged
+            xs = self._xs
+            xs, y0, y1 = self._steady_update(xs if xs is not None else self._floats(), theta, x)
+            self._xs = xs
+            S = self._S_inv
+            self.nis = S[0][0] * y0 * y0 + 2.0 * S[0][1] * y0 * y1 + S[1][1] * y1 * y1
+            self.updates += 1
+            if self._n == 5:
+                self.state = (xs[0], xs[1], xs[2], xs[3])
+                self.disturbance = xs[4]
+            else:
+                self.state = xs  # already the 4-tuple
+            return
         if not self.initialised:
             self.reset(theta, x)
             return
@@ -170,6 +185,15 @@ class StateEstimator:
 
     def predict(self, u: float) -> None:
         """Time update with the applied input u (in the design's input unit)."""
+        if self._float_steady and self.initialised:  # steady, in floats: every cycle once converged
+            xs = self._xs
+            xs = self._xs = self._steady_predict(xs if xs is not None else self._floats(), u)
+            if self._n == 5:
+                self.state = (xs[0], xs[1], xs[2], xs[3])
+                self.disturbance = xs[4]
+            else:
+                self.state = xs
+            return
         if not self.initialised:
             return
         if self._full_left == 0 and self.steady_allowed:
@@ -200,6 +224,7 @@ class StateEstimator:
         written into the float steps."""
         self.kf.P = self._P_ss.copy()
         self._full_left = -1
+        self._float_steady = self.float_path and self.steady_allowed
         if self.float_path:
             key = self.kf.K.tobytes()
             fns = self._compiled.get(key)

@@ -18,6 +18,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+_remainder = math.remainder
+_TWO_PI = 2 * math.pi
+
 
 @dataclass
 class SampleGate:
@@ -35,7 +38,7 @@ class SampleGate:
         if self.last is not None:
             t0, th0, x0 = self.last
             dt = max(0.0, t - t0)
-            d_theta = abs(math.remainder(theta - th0, 2 * math.pi))
+            d_theta = abs(_remainder(theta - th0, _TWO_PI))
             if d_theta > self.max_theta_rate * dt + self.theta_margin or \
                     abs(x - x0) > self.max_x_rate * dt + self.x_margin:
                 self.rejected += 1
@@ -103,16 +106,25 @@ class InnovationMonitor:
 
         ``sigma``: the standard deviations [rad, m] of the theta and x innovations (the filter's S).
         """
-        if self.z_last != (z_theta, z_x):
-            self.z_last = (z_theta, z_x)
+        z = (z_theta, z_x)
+        if self.z_last != z:
+            self.z_last = z
+            if self.min_frozen > 1 and y_theta == y_theta and y_x == y_x:  # not NaN
+                # the usual case of a moving rig: a new span of one sample, nothing to judge yet (what
+                # _new_span and the steps below give, written out)
+                self.n, self.total, self.total_sq = 1, nis, nis * nis
+                self.pushed = 1 if abs(force) > self.hold_force else 0
+                self.y_lo = [y_theta, y_x]
+                self.y_hi = [y_theta, y_x]
+                return False
             self._new_span()
         self.n += 1
         self.total += nis
         self.total_sq += nis * nis
         self.pushed = self.pushed + 1 if abs(force) > self.hold_force else 0
-        for i, y in enumerate((y_theta, y_x)):
-            self.y_lo[i] = min(self.y_lo[i], y)
-            self.y_hi[i] = max(self.y_hi[i], y)
+        lo, hi = self.y_lo, self.y_hi
+        lo[0], lo[1] = min(lo[0], y_theta), min(lo[1], y_x)
+        hi[0], hi[1] = max(hi[0], y_theta), max(hi[1], y_x)
         n = self.n
         if n < self.min_frozen:
             return False
