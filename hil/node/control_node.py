@@ -14,6 +14,7 @@ from hil.node.rig_io import RigInterface
 from hil.node.telemetry import Telemetry
 from hil.protocol import Heartbeat, NodeState
 
+_NAN = float("nan")
 _NODE_STATE = {Mode.IDLE: NodeState.IDLE, Mode.ARMED: NodeState.ARMED, Mode.BALANCING: NodeState.ACTIVE,
                Mode.STOPPED: NodeState.STOPPED, Mode.FAULT: NodeState.FAULT,
                Mode.SWING_UP: NodeState.ACTIVE}  # swinging up drives the motor: ACTIVE on the bus
@@ -57,12 +58,13 @@ class ControlNode:
             self._next_heartbeat = t + self.heartbeat_period
         if self.record:
             est = ctl.state  # the swing observer's while swinging, else the Kalman filter's
+            sample, stamp = r.sample, r.sample_time
+            theta, x, counter = (r.theta, r.x, sample.counter) if sample is not None else (_NAN, _NAN, -1)
             # age at use: from the frame's receive stamp to the end of read, on the loop's clock
-            age = t + read_time - r.sample_time if r.sample_time is not None else float("nan")
+            age = t + read_time - stamp if stamp is not None else _NAN
             self.telemetry.append((
-                t, int(ctl.mode), r.theta if r.sample else float("nan"), r.x if r.sample else float("nan"),
-                est[0], est[1], est[2], est[3], cmd.voltage, float(cmd.enable),
-                r.sample.counter if r.sample else -1, age, c1 - c0, t_estimate, t_control, c4 - c3,
+                t, int(ctl.mode), theta, x, est[0], est[1], est[2], est[3], cmd.voltage, float(cmd.enable),
+                counter, age, c1 - c0, t_estimate, t_control, c4 - c3,
             ))
         return ctl.mode
 

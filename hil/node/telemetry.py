@@ -112,17 +112,20 @@ class RunStats:
     def add(self, row: tuple) -> None:
         """One complete row (:data:`COLUMNS`, then :data:`TRUTH_COLUMNS` and the applied voltage with truth)."""
         t = row[0]
-        if self.rows == 0:
+        rows = self.rows
+        if rows == 0:
             self.t_first = t
             self.max_abs_theta = self.max_abs_x = self.max_abs_voltage = 0.0
-        self.rows += 1
+        self.rows = rows + 1
         self.t_last = t
         if row[10] >= 0:
             self.rows_with_sample += 1
-            if abs(row[2]) < self.min_abs_theta_meas:
-                self.min_abs_theta_meas = abs(row[2])
-            if abs(row[3]) < self.min_abs_x_meas:
-                self.min_abs_x_meas = abs(row[3])
+            a = abs(row[2])
+            if a < self.min_abs_theta_meas:
+                self.min_abs_theta_meas = a
+            a = abs(row[3])
+            if a < self.min_abs_x_meas:
+                self.min_abs_x_meas = a
         truth = self.truth
         theta = row[16] if truth else row[4]  # the estimate runs over the full circle while swinging
         theta = theta - _TWO_PI * _floor((theta + _PI) / _TWO_PI)  # wrap_angle, written out
@@ -131,10 +134,12 @@ class RunStats:
         a = abs(theta)
         if a > self.max_abs_theta:
             self.max_abs_theta = a
-        if abs(x) > self.max_abs_x:
-            self.max_abs_x = abs(x)
-        if abs(row[8]) > self.max_abs_voltage:
-            self.max_abs_voltage = abs(row[8])
+        b = abs(x)
+        if b > self.max_abs_x:
+            self.max_abs_x = b
+        b = abs(row[8])
+        if b > self.max_abs_voltage:
+            self.max_abs_voltage = b
         if a >= _SETTLE_BAND:
             self.settled_since = None
         elif self.settled_since is None:
@@ -179,6 +184,7 @@ class Telemetry:
         self.window: deque[tuple] = deque(maxlen=window)
         self.stats = RunStats(truth=truth)
         self.sink = sink
+        self._width = len(self.columns)
         self._fmt = ",".join(["%.9g"] * len(self.columns)) + "\n"
         self._next_flush = -math.inf
         self._open = False  # the last row is not yet retired
@@ -212,11 +218,13 @@ class Telemetry:
     def add_truth(self, truth: tuple[float, float, float, float], applied: float) -> None:
         """The rig's true state (theta [rad], theta_dot [rad/s], x [m], x_dot [m/s]) and applied voltage [V]
         at the last row (``hil sim``)."""
-        self.window[-1] = (*self.window[-1], *truth, applied)
+        window = self.window
+        window[-1] = (*window[-1], *truth, applied)
 
     def _retire(self, row: tuple) -> None:
-        if len(row) < len(self.columns):  # a row whose truth never came: NaN there
-            row = (*row, *([math.nan] * (len(self.columns) - len(row))))
+        n = self._width
+        if len(row) < n:  # a row whose truth never came: NaN there
+            row = (*row, *([math.nan] * (n - len(row))))
         self.stats.add(row)
         sink = self.sink
         if sink is not None:
