@@ -88,3 +88,24 @@ def test_encoder_node_sends_at_its_rate_with_a_rolling_counter(buses):
     assert len(counters) == 300
     assert counters[:3] == [0, 1, 2] and counters[256] == 0
     assert node.sent["HeartbeatEncoder"] == 3
+
+
+def test_a_reading_sets_every_field_and_is_new_each_read(buses):
+    """read() builds its Reading field by field: none may be left out, and the last one must not change."""
+    from dataclasses import fields
+
+    from hil.control.interfaces import Reading
+
+    ctl, rig = buses
+    ri = RigInterface(ctl, codec, params.load("default").encoders)
+    rig.send(*codec.encode(EncoderSample(100, 10, 1)))
+    first = ri.read(0.0)
+    assert {f.name: getattr(first, f.name) for f in fields(Reading)}  # AttributeError for a field never set
+    assert first.sample == EncoderSample(100, 10, 1) and first.samples_new == 1 and first.sample_time == 0.0
+    rig.send(*codec.encode(EncoderSample(200, 20, 2)))
+    second = ri.read(0.001)
+    assert second is not first and first.sample == EncoderSample(100, 10, 1)
+    assert second.sample == EncoderSample(200, 20, 2) and second.last_sample_time == 0.0
+    third = ri.read(0.002)
+    assert third.sample is None and third.samples_new == 0 and third.last_sample_time == 0.0
+    assert (third.bus_errors, third.foreign_commands, third.bus_off, third.tx_failures_in_row) == (0, 0, False, 0)

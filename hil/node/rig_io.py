@@ -31,6 +31,8 @@ from hil.protocol import (
 )
 from hil.transport import FrameIO, describe_error_frame
 
+_new = object.__new__
+
 # The ``rx`` keys of frames the controller dropped: the codec's reasons and the counter and command checks.
 DROPPED = (*DROP_REASONS, "stale_sample", "counter_jump", "foreign_command")
 
@@ -154,13 +156,16 @@ class RigInterface:
         if sample is not None:
             theta, x = calibrate(self.enc, sample)
             self.last_sample, self.last_sample_time = sample, sample_time
-        return Reading(sample=sample, theta=theta, x=x, sample_time=sample_time,
-                       last_sample_time=self.last_sample_time, samples_new=samples_new,
-                       samples_lost=self.sample_counter.lost, status=self.status, status_time=self.status_time,
-                       foreign_commands=foreign, bus_errors=bus_errors, bus_off=bus_off,
-                       bus_error_text=bus_error_text, tx_failures_in_row=tx_failures,
-                       tx_error_text=(io.last_tx_error or "send failed") if tx_failures else "",
-                       heartbeats=self.heartbeats)
+        # every field set on a bare Reading: a call with 16 keywords costs four times this (test_nodes checks
+        # that no field is left out)
+        r = _new(Reading)
+        r.sample, r.theta, r.x, r.sample_time = sample, theta, x, sample_time
+        r.last_sample_time, r.samples_new, r.samples_lost = self.last_sample_time, samples_new, self.sample_counter.lost
+        r.status, r.status_time, r.heartbeats = self.status, self.status_time, self.heartbeats
+        r.foreign_commands, r.bus_errors, r.bus_off, r.bus_error_text = foreign, bus_errors, bus_off, bus_error_text
+        r.tx_failures_in_row = tx_failures
+        r.tx_error_text = (io.last_tx_error or "send failed") if tx_failures else ""
+        return r
 
     def write(self, now: float, voltage: float, enable: bool, sample_ref: int = 0) -> bool:
         """Send one MotorCommand; a value the codec refuses becomes 0 V / disable. False if not sent."""
