@@ -17,6 +17,7 @@ from hil.node.rig_io import RigInterface
 from hil.protocol import default_codec
 from hil.timing import RealClock
 from hil.transport import BusOptions, FrameIO, id_filters, open_bus, parse_bus_kwargs
+from hil.transport.inproc import InProcessBus
 
 
 def pair(**kw):
@@ -109,3 +110,44 @@ def test_a_sent_data_frame_has_every_attribute_python_cans_constructor_gives_it(
     for name in can.Message.__slots__:
         if name != "__weakref__":
             assert getattr(fast, name) == getattr(ref, name) and type(getattr(fast, name)) is type(getattr(ref, name))
+
+
+def inproc_pair(**kw):
+    ch = uuid.uuid4().hex
+    return FrameIO(InProcessBus(ch, receive_own_messages=True), **kw), FrameIO(InProcessBus(ch))
+
+
+@given(st.lists(st.sampled_from([0x110, 0x120, 0x555, "error", "echo"]), max_size=12))
+def test_drain_takes_what_recv_would_take_one_by_one(kinds):
+    """hil-inproc's straight path of drain() gives recv's frames, order, stamps and counters, echoes and
+    foreign IDs dropped, error frames kept; an empty queue is an empty list."""
+    results = []
+    for take in ("recv", "drain"):
+        clock = iter(range(1000))
+        rx, tx = inproc_pair(accept_ids={0x110, 0x120}, time_source=lambda c=clock: float(next(c)))
+        for i, kind in enumerate(kinds):
+            if kind == "error":
+                tx.send_message(can.Message(arbitration_id=0x40, is_error_frame=True, data=b"", is_extended_id=False))
+            elif kind == "echo":
+                rx.send(0x120, bytes([i]))  # our own frame, handed back by receive_own_messages
+            else:
+                tx.send(kind, bytes([i]))
+        if take == "recv":
+            got = []
+            while (m := rx.recv(0.0)) is not None:
+                got.append(m)
+        else:
+            got = rx.drain()
+            assert rx.drain() == []
+        results.append(([(m.arbitration_id, bytes(m.data), m.is_error_frame, m.timestamp) for m in got],
+                        {k: v for k, v in rx.stats.items() if k.startswith("rx")}))
+        rx.shutdown()
+        tx.shutdown()
+    assert results[0] == results[1]
+
+
+def test_drain_of_a_closed_bus_is_counted_not_raised():
+    for io in (FrameIO(open_bus(BusOptions.virtual(uuid.uuid4().hex))),
+               FrameIO(open_bus(BusOptions.in_process(uuid.uuid4().hex)))):
+        io.bus.shutdown()
+        assert io.drain() == [] and io.stats["rx_fault"] == 1
