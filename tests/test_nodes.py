@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 import uuid
+from dataclasses import replace
 
 import can
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from firmware_sim.driver import MotorDriver
 from firmware_sim.nodes import DriverNode, EncoderNode, Periodic
 from hil import params
-from hil.node.rig_io import RigInterface
+from hil.node.rig_io import RigInterface, calibrate
 from hil.protocol import EncoderSample, MotorCommand, default_codec
 from hil.transport import BusOptions, FrameIO, open_bus
+from hil.transport.inproc import InProcessBus
 
 codec = default_codec()
 
@@ -109,3 +113,22 @@ def test_a_reading_sets_every_field_and_is_new_each_read(buses):
     third = ri.read(0.002)
     assert third.sample is None and third.samples_new == 0 and third.last_sample_time == 0.0
     assert (third.bus_errors, third.foreign_commands, third.bus_off, third.tx_failures_in_row) == (0, 0, False, 0)
+
+
+@given(st.integers(-(2**23), 2**23 - 1), st.integers(-(2**23), 2**23 - 1), st.integers(0, 255),
+       st.sampled_from(["default", "quanser-ip02"]), st.floats(-4.0, 4.0), st.floats(-0.5, 0.5),
+       st.sampled_from([1, -1]), st.sampled_from([1, -1]))
+def test_a_reading_holds_the_calibrated_sample_bit_for_bit(cart, pend, counter, preset, pend_offset, cart_offset,
+                                                          cart_sign, pend_sign):
+    """read() calibrates as calibrate() does (it writes the formula out): the same floats, whatever the counts,
+    signs and offsets."""
+    ch = f"test-{uuid.uuid4().hex}"
+    ctl, rig = FrameIO(InProcessBus(ch), time_source=lambda: 0.0), FrameIO(InProcessBus(ch))
+    enc = replace(params.load(preset).encoders, pend_offset_rad=pend_offset, cart_offset_m=cart_offset,
+                  cart_sign=cart_sign, pend_sign=pend_sign)
+    sample = EncoderSample(cart, pend, counter)
+    rig.send(*codec.encode(sample))
+    r = RigInterface(ctl, codec, enc).read(0.0)
+    assert (r.theta, r.x) == calibrate(enc, sample)
+    ctl.shutdown()
+    rig.shutdown()

@@ -32,6 +32,7 @@ from hil.protocol import (
 from hil.transport import FrameIO, describe_error_frame
 
 _new = object.__new__
+_floor, _PI, _TWO_PI = math.floor, math.pi, 2.0 * math.pi
 
 # The ``rx`` keys of frames the controller dropped: the codec's reasons and the counter and command checks.
 DROPPED = (*DROP_REASONS, "stale_sample", "counter_jump", "foreign_command")
@@ -153,8 +154,11 @@ class RigInterface:
             self._io_faults = faults
         tx_failures = self.tx_failures_in_row
         theta = x = 0.0
-        if sample is not None:
-            theta, x = calibrate(self.enc, sample)
+        if sample is not None:  # calibrate() and its wrap_angle, written out (test_nodes holds them equal)
+            enc = self.enc
+            x = enc.cart_sign * (sample.cart_count + 0.5) * enc.cart_m_per_count + enc.cart_offset_m
+            theta = enc.pend_sign * (sample.pend_count + 0.5) * enc.pend_rad_per_count + enc.pend_offset_rad
+            theta = theta - _TWO_PI * _floor((theta + _PI) / _TWO_PI)
             self.last_sample, self.last_sample_time = sample, sample_time
         # every field set on a bare Reading: a call with 16 keywords costs four times this (test_nodes checks
         # that no field is left out)

@@ -10,11 +10,13 @@ comment defines. ``encode`` refuses out-of-range values, never wraps them; ``dec
 from __future__ import annotations
 
 import enum
+import functools
 from collections.abc import Callable
 from dataclasses import astuple, dataclass, fields
 from importlib import resources
 
 import cantools
+import numpy as np
 
 from hil.errors import ProtocolError
 
@@ -122,6 +124,30 @@ def _crc_table() -> list[int]:
 _CRC_TABLE = _crc_table()
 
 
+@functools.cache
+def crc_chunk_table(length: int, offset: int) -> bytes:
+    """What the payload bytes ``offset`` and ``offset + 1`` of a ``length``-byte payload add to its CRC-8
+    (xor), indexed by their little-endian 16-bit value (one byte's 256 entries at the payload's end).
+
+    The CRC's register step is linear (``table[a ^ b] = table[a] ^ table[b]``), so a byte's share is
+    the register after that byte alone, fed from a zero register, then walked through the zero bytes
+    after it; the ID bytes and the initial register only add a constant (the CRC of a zero payload).
+    """
+    def share(position: int) -> np.ndarray:
+        out = []
+        for b in range(256):
+            r = _CRC_TABLE[b]
+            for _ in range(length - 1 - position):
+                r = _CRC_TABLE[r]
+            out.append(r)
+        return np.array(out, dtype=np.uint8)
+
+    lo = share(offset)
+    if offset + 1 >= length:
+        return lo.tobytes()
+    return (share(offset + 1)[:, None] ^ lo[None, :]).tobytes()  # [hi * 256 + lo]
+
+
 
 @dataclass(frozen=True, slots=True)
 class _Field:
@@ -181,6 +207,7 @@ class _MessageCodec:
         self.decoders = [(f.start, f.mask, f.length if f.signed else 0, attr in self.bool_fields,
                           None if f.integer else (f.scale, f.offset)) for attr, f in self.layout]
         self.crc_clear = ~(self.crc.mask << self.crc.start) if self.crc else -1
+        self.crc_tables: dict[str, bytes] = {}  # filled by source(): the chunk tables its CRC expression names
         # encode(rec) -> bytes, decode(data) -> record: generated from the layout above (see source())
         self.encode, self.decode = self._compile()
 
@@ -211,8 +238,7 @@ class _MessageCodec:
                 "        ok = False", "    if not ok:", f"        refuse(({args}))",
                 f"    word = {' | '.join(parts) or '0'}"]
         if self.crc is not None:
-            body += [f"    p = word.to_bytes({self.length}, 'little')",
-                     f"    word |= ({self._crc_expr('p')}) << {self.crc.start}"]
+            body.append(f"    word |= ({self._crc_expr('word')}) << {self.crc.start}")
         body.append(f"    return word.to_bytes({self.length}, 'little')")
         enc = ["def encode(rec):"] + [f"    v{n} = rec.{attr}" for n, (attr, _f) in enumerate(self.layout)] + body
         enc_values = [f"def encode_values({', '.join(values)}):", *body]
@@ -223,7 +249,7 @@ class _MessageCodec:
                f" + {f', expected {self.length}'!r}, 'bad_length')",
                "    word = int.from_bytes(data, 'little')"]
         if self.crc is not None:
-            dec += [f"    if (word >> {self.crc.start}) & {self.crc.mask:#x} != {self._crc_expr('data')}:",
+            dec += [f"    if (word >> {self.crc.start}) & {self.crc.mask:#x} != {self._crc_expr('word')}:",
                     f"        raise ProtocolError({f'{self.name} (0x{self.frame_id:03X}): CRC mismatch'!r}, 'bad_crc')"]
         args: list[str] = []
         for n, (attr, f) in enumerate(self.layout):
@@ -245,18 +271,19 @@ class _MessageCodec:
         dec.append("    return rec")
         return "\n".join(enc + enc_values + dec) + "\n"
 
-    def _crc_expr(self, payload: str) -> str:
-        """An expression for :meth:`crc_of` of the bytes ``payload`` (the CRC field's bits are masked out
-        here, so ``payload`` may hold them): the register starts after the ID bytes and walks the bytes as
-        one nested lookup, a byte wholly inside the CRC field fed as 0 without reading it (measured here
-        three times faster than a loop over ``to_bytes``)."""
+    def _crc_expr(self, word: str) -> str:
+        """An expression for :meth:`crc_of` of the payload integer ``word`` (its CRC field's bits are masked
+        out here, so ``word`` may hold them): the CRC is affine in the payload bits, so it is the CRC of an
+        all-zero payload xor one look-up per 16-bit chunk in :func:`crc_chunk_table` (four look-ups for
+        eight bytes, where a byte-wise walk takes eight and a loop over ``to_bytes`` more)."""
         assert self.crc is not None
-        expr = str(self.crc_register)
-        for i in range(self.length):
-            keep = (self.crc_clear >> 8 * i) & 0xFF
-            byte = "" if keep == 0 else f" ^ {payload}[{i}]" if keep == 0xFF else f" ^ ({payload}[{i}] & {keep:#x})"
-            expr = f"table[{expr}{byte}]"
-        return f"{expr} ^ 0xFF"
+        terms = [str(crc8_sae_j1850(bytes(self.length), register=self.crc_register))]
+        for k in range(0, self.length, 2):
+            keep = (self.crc_clear >> 8 * k) & (0xFFFF if k + 1 < self.length else 0xFF)
+            if keep:
+                self.crc_tables[f"crc{k}"] = crc_chunk_table(self.length, k)
+                terms.append(f"crc{k}[({word} >> {8 * k}) & {keep:#x}]" if k else f"crc{k}[{word} & {keep:#x}]")
+        return " ^ ".join(terms)
 
     def refuse(self, values: tuple) -> None:
         """Raise :class:`ProtocolError` (``bad_value``) naming the first value of ``values`` (the layout's
@@ -272,7 +299,9 @@ class _MessageCodec:
         namespace: dict[str, object] = {"ProtocolError": ProtocolError, "record": self.record, "table": _CRC_TABLE,
                                         "refuse": self.refuse, "new": object.__new__}
         namespace.update({f"set{i}": getattr(self.record, name).__set__ for i, name in enumerate(names)})
-        exec(compile(self.source(), f"<codec {self.name}>", "exec"), namespace)
+        source = self.source()  # (fills crc_tables)
+        namespace.update(self.crc_tables)
+        exec(compile(source, f"<codec {self.name}>", "exec"), namespace)
         self.encode_values: Callable[..., bytes] = namespace["encode_values"]  # type: ignore[assignment]
         return namespace["encode"], namespace["decode"]  # type: ignore[return-value]
 
