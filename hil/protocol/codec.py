@@ -10,11 +10,13 @@ comment defines. ``encode`` refuses out-of-range values, never wraps them; ``dec
 from __future__ import annotations
 
 import enum
+import functools
 from collections.abc import Callable
 from dataclasses import astuple, dataclass, fields
 from importlib import resources
 
 import cantools
+import numpy as np
 
 from hil.errors import ProtocolError
 
@@ -122,6 +124,30 @@ def _crc_table() -> list[int]:
 _CRC_TABLE = _crc_table()
 
 
+@functools.cache
+def crc_chunk_table(length: int, offset: int) -> bytes:
+    """What the payload bytes ``offset`` and ``offset + 1`` of a ``length``-byte payload add to its CRC-8
+    (xor), indexed by their little-endian 16-bit value (one byte's 256 entries at the payload's end).
+
+    The CRC's register step is linear (``table[a ^ b] = table[a] ^ table[b]``), so a byte's share is
+    the register after that byte alone, fed from a zero register, then walked through the zero bytes
+    after it; the ID bytes and the initial register only add a constant (the CRC of a zero payload).
+    """
+    def share(position: int) -> np.ndarray:
+        out = []
+        for b in range(256):
+            r = _CRC_TABLE[b]
+            for _ in range(length - 1 - position):
+                r = _CRC_TABLE[r]
+            out.append(r)
+        return np.array(out, dtype=np.uint8)
+
+    lo = share(offset)
+    if offset + 1 >= length:
+        return lo.tobytes()
+    return (share(offset + 1)[:, None] ^ lo[None, :]).tobytes()  # [hi * 256 + lo]
+
+
 
 @dataclass(frozen=True, slots=True)
 class _Field:
@@ -181,6 +207,7 @@ class _MessageCodec:
         self.decoders = [(f.start, f.mask, f.length if f.signed else 0, attr in self.bool_fields,
                           None if f.integer else (f.scale, f.offset)) for attr, f in self.layout]
         self.crc_clear = ~(self.crc.mask << self.crc.start) if self.crc else -1
+        self.crc_tables: dict[str, bytes] = {}  # filled by source(): the chunk tables its CRC expression names
         # encode(rec) -> bytes, decode(data) -> record: generated from the layout above (see source())
         self.encode, self.decode = self._compile()
 
@@ -189,28 +216,32 @@ class _MessageCodec:
         return crc8_sae_j1850((word & self.crc_clear).to_bytes(self.length, "little"), register=self.crc_register)
 
     def source(self) -> str:
-        """Python source of this message's ``encode(rec) -> bytes`` and ``decode(data) -> record``.
+        """Python source of this message's ``encode(rec) -> bytes``, ``encode_values(*fields) -> bytes`` (the
+        same without a record: a sender's hot path) and ``decode(data) -> record``.
 
-        Generated from the layout: every start bit, mask, scale, offset and limit is a literal, the CRC
-        is a table walk over the payload bytes, inline. Nothing in it is written by hand per message.
+        Generated from the layout: every start bit, mask, scale, offset and limit is a literal; the range
+        checks of all signals are one chained comparison (a value that cannot be compared, or any out of
+        range, goes to ``refuse``, which names the first bad signal); the CRC is one nested table walk over
+        the payload's bytes; the record is built by setting its slots. Nothing in it is written by hand
+        per message.
         """
-        enc = ["def encode(rec):"]
-        parts = []
-        for n, (attr, f) in enumerate(self.layout):
-            lo, hi = repr(f.minimum), repr(f.maximum)
-            enc += [f"    v{n} = rec.{attr}",
-                    f"    if not (isinstance(v{n}, (int, float)) and {lo} <= v{n} <= {hi}):",
-                    f"        raise ProtocolError({self.name + '.' + f.name + ': '!r} + repr(v{n})"
-                    f" + {f' is outside [{f.minimum:g}, {f.maximum:g}]'!r}, 'bad_value')"]
+        values = [f"v{n}" for n in range(len(self.layout))]
+        checks, parts = [], []
+        for n, (_attr, f) in enumerate(self.layout):
+            checks.append(f"{f.minimum!r} <= v{n} <= {f.maximum!r}")
             # an offset of 0 and a start of 0 are left out (x - 0.0 is x, for -0.0 too; << 0 is nothing)
             shifted = f"v{n} - {f.offset!r}" if f.offset != 0 else f"v{n}"
             raw = f"int(v{n})" if f.integer else f"round(({shifted}) / {f.scale!r})"
             parts.append(f"(({raw} & {f.mask:#x}) << {f.start})" if f.start else f"({raw} & {f.mask:#x})")
-        enc.append(f"    word = {' | '.join(parts) or '0'}")
+        args = ", ".join(values) + ("," if len(values) == 1 else "")
+        body = ["    try:", f"        ok = {' and '.join(checks) or 'True'}", "    except TypeError:",
+                "        ok = False", "    if not ok:", f"        refuse(({args}))",
+                f"    word = {' | '.join(parts) or '0'}"]
         if self.crc is not None:
-            enc += self._crc_lines("word", "c")
-            enc.append(f"    word |= c << {self.crc.start}")
-        enc.append(f"    return word.to_bytes({self.length}, 'little')")
+            body.append(f"    word |= ({self._crc_expr('word')}) << {self.crc.start}")
+        body.append(f"    return word.to_bytes({self.length}, 'little')")
+        enc = ["def encode(rec):"] + [f"    v{n} = rec.{attr}" for n, (attr, _f) in enumerate(self.layout)] + body
+        enc_values = [f"def encode_values({', '.join(values)}):", *body]
 
         dec = ["def decode(data):",
                f"    if len(data) != {self.length}:",
@@ -218,8 +249,7 @@ class _MessageCodec:
                f" + {f', expected {self.length}'!r}, 'bad_length')",
                "    word = int.from_bytes(data, 'little')"]
         if self.crc is not None:
-            dec += self._crc_lines("word", "c")
-            dec += [f"    if (word >> {self.crc.start}) & {self.crc.mask:#x} != c:",
+            dec += [f"    if (word >> {self.crc.start}) & {self.crc.mask:#x} != {self._crc_expr('word')}:",
                     f"        raise ProtocolError({f'{self.name} (0x{self.frame_id:03X}): CRC mismatch'!r}, 'bad_crc')"]
         args: list[str] = []
         for n, (attr, f) in enumerate(self.layout):
@@ -235,22 +265,44 @@ class _MessageCodec:
                             f"r{n} * {f.scale!r} + {f.offset!r}")
         for index, value in self.fixed_args:
             args.insert(index, repr(value))
-        dec.append(f"    return record({', '.join(args)})")
-        return "\n".join(enc + dec) + "\n"
+        # the record's slots set straight (its frozen __init__ sets each through object.__setattr__)
+        dec.append("    rec = new(record)")
+        dec += [f"    set{i}(rec, {a})" for i, a in enumerate(args)]
+        dec.append("    return rec")
+        return "\n".join(enc + enc_values + dec) + "\n"
 
-    def _crc_lines(self, word: str, out: str) -> list[str]:
-        """Source lines that set ``out`` to :meth:`crc_of` of the payload ``word``: the register starts after
-        the ID bytes and walks the payload's bytes in a loop (measured here: faster than the walk unrolled
-        into indexed lookups, and than a 64 K-entry table taking two bytes a lookup)."""
+    def _crc_expr(self, word: str) -> str:
+        """An expression for :meth:`crc_of` of the payload integer ``word`` (its CRC field's bits are masked
+        out here, so ``word`` may hold them): the CRC is affine in the payload bits, so it is the CRC of an
+        all-zero payload xor one look-up per 16-bit chunk in :func:`crc_chunk_table` (four look-ups for
+        eight bytes, where a byte-wise walk takes eight and a loop over ``to_bytes`` more)."""
         assert self.crc is not None
-        clear = self.crc_clear & ((1 << 8 * self.length) - 1)
-        return [f"    r = {self.crc_register}",
-                f"    for b in ({word} & {clear:#x}).to_bytes({self.length}, 'little'):",
-                "        r = table[r ^ b]", f"    {out} = r ^ 0xFF"]
+        terms = [str(crc8_sae_j1850(bytes(self.length), register=self.crc_register))]
+        for k in range(0, self.length, 2):
+            keep = (self.crc_clear >> 8 * k) & (0xFFFF if k + 1 < self.length else 0xFF)
+            if keep:
+                self.crc_tables[f"crc{k}"] = crc_chunk_table(self.length, k)
+                terms.append(f"crc{k}[({word} >> {8 * k}) & {keep:#x}]" if k else f"crc{k}[{word} & {keep:#x}]")
+        return " ^ ".join(terms)
+
+    def refuse(self, values: tuple) -> None:
+        """Raise :class:`ProtocolError` (``bad_value``) naming the first value of ``values`` (the layout's
+        order) that is not a number inside its signal's range."""
+        for v, (_attr, f) in zip(values, self.layout):
+            if not (isinstance(v, (int, float)) and f.minimum <= v <= f.maximum):
+                raise ProtocolError(f"{self.name}.{f.name}: {v!r} is outside [{f.minimum:g}, {f.maximum:g}]",
+                                    "bad_value")
+        raise ProtocolError(f"{self.name}: values {values!r} refused", "bad_value")  # pragma: no cover
 
     def _compile(self) -> tuple[Callable[[Record], bytes], Callable[[bytes | bytearray], Record]]:
-        namespace: dict[str, object] = {"ProtocolError": ProtocolError, "record": self.record, "table": _CRC_TABLE}
-        exec(compile(self.source(), f"<codec {self.name}>", "exec"), namespace)
+        names = [f.name for f in fields(self.record)]
+        namespace: dict[str, object] = {"ProtocolError": ProtocolError, "record": self.record, "table": _CRC_TABLE,
+                                        "refuse": self.refuse, "new": object.__new__}
+        namespace.update({f"set{i}": getattr(self.record, name).__set__ for i, name in enumerate(names)})
+        source = self.source()  # (fills crc_tables)
+        namespace.update(self.crc_tables)
+        exec(compile(source, f"<codec {self.name}>", "exec"), namespace)
+        self.encode_values: Callable[..., bytes] = namespace["encode_values"]  # type: ignore[assignment]
         return namespace["encode"], namespace["decode"]  # type: ignore[return-value]
 
 
@@ -321,6 +373,17 @@ class Codec:
         looked up once for a sender's hot path; ``encode`` raises as :meth:`encode` does."""
         mc = self._by_type[record_type]
         return mc.frame_id, mc.encode
+
+    def decoder(self, record_type: type) -> Callable[[bytes | bytearray], Record]:
+        """``decode(payload) -> record`` of a record type with one message (not Heartbeat), for a receiver's
+        hot path: :meth:`decode` without the ID's look-up; raises :class:`ProtocolError` as it does."""
+        return self._by_type[record_type].decode
+
+    def values_encoder(self, record_type: type) -> tuple[int, Callable[..., bytes]]:
+        """As :meth:`encoder`, with ``encode(*fields) -> payload`` taking the record's fields in their order
+        (no record built: a sender's hot path); ``encode`` raises as :meth:`encode` does."""
+        mc = self._by_type[record_type]
+        return mc.frame_id, mc.encode_values
 
     def crc_bits(self, arbitration_id: int) -> range:
         """The payload bit positions (little-endian bit numbering) of a message's CRC field; empty without one."""
