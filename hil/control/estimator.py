@@ -114,20 +114,24 @@ class StateEstimator:
         self.nis = 0.0
         self._snapshot()
 
+    def _float_update(self, theta: float, x: float) -> None:
+        """The steady-state measurement update in floats (the gain fixed, S from the converged filter)."""
+        xs = self._xs
+        xs, y0, y1 = self._steady_update(xs if xs is not None else self._floats(), theta, x)
+        self._xs = xs
+        S = self._S_inv
+        self.nis = S[0][0] * y0 * y0 + 2.0 * S[0][1] * y0 * y1 + S[1][1] * y1 * y1
+        self.updates += 1
+        if self._n == 5:
+            self.state = (xs[0], xs[1], xs[2], xs[3])
+            self.disturbance = xs[4]
+        else:
+            self.state = tuple(xs) if type(xs) is not tuple else xs
+
     def update(self, theta: float, x: float) -> None:
         """Measurement update with theta [rad], x [m]."""
         if self._float_steady and self.initialised:  # steady, in floats: every cycle once converged
-            xs = self._xs
-            xs, y0, y1 = self._steady_update(xs if xs is not None else self._floats(), theta, x)
-            self._xs = xs
-            S = self._S_inv
-            self.nis = S[0][0] * y0 * y0 + 2.0 * S[0][1] * y0 * y1 + S[1][1] * y1 * y1
-            self.updates += 1
-            if self._n == 5:
-                self.state = (xs[0], xs[1], xs[2], xs[3])
-                self.disturbance = xs[4]
-            else:
-                self.state = xs  # already the 4-tuple
+            self._float_update(theta, x)
             return
         if not self.initialised:
             self.reset(theta, x)
@@ -135,15 +139,7 @@ class StateEstimator:
         if self._full_left == 0 and self.steady_allowed:
             self._hand_over()
         if self._full_left < 0 and self.float_path and self.steady_allowed:  # steady, in floats
-            xs = self._xs
-            xs, y0, y1 = self._steady_update(xs if xs is not None else self._floats(), theta, x)
-            self._xs = xs
-            S = self._S_inv
-            self.nis = S[0][0] * y0 * y0 + 2.0 * S[0][1] * y0 * y1 + S[1][1] * y1 * y1
-            self.updates += 1
-            self.state = (xs[0], xs[1], xs[2], xs[3])
-            if self._n == 5:
-                self.disturbance = xs[4]
+            self._float_update(theta, x)
             return
         self._to_kf()
         self._z[0, 0] = theta

@@ -79,6 +79,7 @@ class _WireMessage(can.Message):
 
 
 _new_message = object.__new__
+_data_frame = _WireMessage.data_frame
 
 
 class FrameIO:
@@ -132,16 +133,8 @@ class FrameIO:
 
     def send(self, arbitration_id: int, data: bytes) -> bool:
         """Send one classic 11-bit data frame; False (and counted) when the backend refuses it."""
-        msg = _new_message(_WireMessage)  # _WireMessage.data_frame written out: the hot path of every cycle
-        msg.timestamp = 0.0
-        msg.arbitration_id = arbitration_id
-        msg.is_extended_id = msg.is_remote_frame = msg.is_error_frame = msg.is_fd = False
-        msg.bitrate_switch = msg.error_state_indicator = False
-        msg.is_rx = True
-        msg.channel = None
-        msg.data = buf = bytearray(data)
-        msg.dlc = len(buf)
-        try:  # _transmit written out too
+        msg = _data_frame(arbitration_id, data)
+        try:  # _transmit written out: the hot path of every cycle
             self.bus.send(msg, timeout=0.001)
         except (can.CanError, OSError, ValueError) as err:
             self.stats["tx_error"] += 1
