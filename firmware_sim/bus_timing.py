@@ -357,12 +357,7 @@ class BusSchedule:
             self._current = None
             self.busy = False
             end = self._free = self._end
-            pending = self._pending  # :meth:`_refresh` written out: this runs for every frame
-            if not pending:
-                self.next_t = math.inf
-            else:
-                first = pending[0][0] if len(pending) == 1 else min(f[0] for f in pending)
-                self.next_t = first if first > end else end
+            self._refresh()
             if cur[4] is not None:
                 self.sent += 1
                 cur[4](end, *cur[5])

@@ -237,25 +237,20 @@ def free_step_source(c: Coefficients, fr: Friction, drive: Drive, i_limit: float
                         "        e2, p1h, ez, c1, c23, c4 = got", "        hh = hh2 * p1h"]
     body = [] if inductive else quasi("i", "v")
     body += stage("1", "th", "w", "v", "i")
-    body.append("        th2, w2, v2 = th + hh2 * w, w + hh2 * a1, v + hh2 * b1")
-    if inductive:
-        body += [f"        n1 = (voltage - {ke} * v) / {L}", "        i2 = e2 * i + hh * n1", *clamp_lines("i2")]
-    else:
-        body += quasi("i2", "v2")
-    body += stage("2", "th2", "w2", "v2", "i2")
-    body.append("        th3, w3, v3 = th + hh2 * w2, w + hh2 * a2, v + hh2 * b2")
-    if inductive:
-        body += [f"        n2 = (voltage - {ke} * v2) / {L}", "        i3 = e2 * i + hh * n2", *clamp_lines("i3")]
-    else:
-        body += quasi("i3", "v3")
-    body += stage("3", "th3", "w3", "v3", "i3")
-    body.append("        th4, w4, v4 = th + h * w3, w + h * a3, v + h * b3")
-    if inductive:
-        body += [f"        n3 = (voltage - {ke} * v3) / {L}", "        i4 = e2 * i2 + hh * (2.0 * n3 - n1)",
-                 *clamp_lines("i4")]
-    else:
-        body += quasi("i4", "v4")
-    body += stage("4", "th4", "w4", "v4", "i4")
+    # stages 2-4: (stage, its fraction of h, the slopes of the stage before, the current's exponential step
+    # from the stage before's back-EMF n_k)
+    for n, frac, (w_k, a_k, b_k, v_k), current in (
+            ("2", "hh2", ("w", "a1", "b1", "v"), "e2 * i + hh * n1"),
+            ("3", "hh2", ("w2", "a2", "b2", "v2"), "e2 * i + hh * n2"),
+            ("4", "h", ("w3", "a3", "b3", "v3"), "e2 * i2 + hh * (2.0 * n3 - n1)")):
+        k = int(n) - 1
+        body.append(f"        th{n}, w{n}, v{n} = th + {frac} * {w_k}, w + {frac} * {a_k}, v + {frac} * {b_k}")
+        if inductive:
+            body += [f"        n{k} = (voltage - {ke} * {v_k}) / {L}", f"        i{n} = {current}",
+                     *clamp_lines(f"i{n}")]
+        else:
+            body += quasi(f"i{n}", f"v{n}")
+        body += stage(n, f"th{n}", f"w{n}", f"v{n}", f"i{n}")
     body += ["        k = h / 6.0", "        v_new = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)"]
     if inductive:
         body += [f"        n4 = (voltage - {ke} * v4) / {L}",
@@ -581,6 +576,7 @@ class Plant:
     def advance(self, dt: float, voltage: float, disturbance: float = 0.0) -> None:
         """Integrate ``dt`` [s] with the motor at ``voltage`` [V] and a cart force ``disturbance`` [N]."""
         s = self.s
+        left = None
         if not (self._dry or s.at_stop):
             # no joint can be held: the substeps of :meth:`_substep` in one generated loop, the state written
             # back once (or where the cart reaches an end stop, from where the general substeps go on)
@@ -590,8 +586,7 @@ class Plant:
             self._end_stops()
         elif dt <= 0:
             return
-        else:
-            left = max(1, math.ceil(dt / self.max_step - 1e-9))
-        h = dt / max(1, math.ceil(dt / self.max_step - 1e-9))
-        for _ in range(left):
+        n = max(1, math.ceil(dt / self.max_step - 1e-9))  # the free run's substeps too: the same h
+        h = dt / n
+        for _ in range(n if left is None else left):
             self._substep(h, voltage, disturbance)

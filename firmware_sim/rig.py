@@ -120,7 +120,7 @@ class Rig:
                 self._disturbance = self._rng.gauss(0.0, self.disturbance_std)
             if self.on_sample is not None:
                 self.on_sample(now)
-        self.due = min(enc.sample_due.next, enc.heartbeat_due.next, drv.status_due.next, drv.heartbeat_due.next)
+        self.reschedule()
 
     def handle(self, frame: can.Message, now: float) -> str:
         """A received frame at ``now``: integrate up to it, then let the driver node take it."""

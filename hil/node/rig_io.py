@@ -18,7 +18,6 @@ from typing import Any
 
 from hil.control.angles import wrap_angle
 from hil.control.interfaces import Reading
-from hil.errors import ProtocolError
 from hil.params import Encoders
 from hil.protocol import (
     DROP_REASONS,
@@ -28,11 +27,11 @@ from hil.protocol import (
     Heartbeat,
     MotorCommand,
     RollingCounter,
+    next_counter,
 )
 from hil.transport import FrameIO, describe_error_frame
 
 _new = object.__new__
-_floor, _PI, _TWO_PI = math.floor, math.pi, 2.0 * math.pi
 
 # The ``rx`` keys of frames the controller dropped: the codec's reasons and the counter and command checks.
 DROPPED = (*DROP_REASONS, "stale_sample", "counter_jump", "foreign_command")
@@ -85,17 +84,14 @@ class RigInterface:
         # the hot path's codec entries, looked up once: the command's fields straight to bytes, the sample's
         # decoder (both raise ProtocolError, a ValueError, as encode and decode do)
         self._command_id, self._encode_command = codec.values_encoder(MotorCommand)
-        self._command_modulo = 1 << codec.signal_bits("MotorCommand", "Counter")
-        self._sample_id, self._decode_sample = codec.encoder(EncoderSample)[0], codec.decoder(EncoderSample)
+        self._command_bits = codec.signal_bits("MotorCommand", "Counter")
         # every frame received by now in one call (FrameIO.drain; recv until None for an io without it)
         self._drain = getattr(io, "drain", None) or self._recv_all
 
     def read(self, now: float) -> Reading:
         """Drain the bus at ``now``; the newest accepted encoder sample and the latest status.
 
-        An EncoderSample data frame is decoded here straight (the codec's ``classify`` for it, written
-        out: one a cycle); every other frame goes through ``classify``. A new :class:`Reading` each call,
-        built once at the end: the controller may keep the last one.
+        A new :class:`Reading` each call, built once at the end: the controller may keep the last one.
         """
         sample = sample_time = None
         samples_new = foreign = bus_errors = 0
@@ -103,18 +99,9 @@ class RigInterface:
         bus_error_text = ""
         frames = self._drain()
         if frames:
-            rx, observer, sample_id, decode_sample = self.rx, self.observer, self._sample_id, self._decode_sample
+            rx, observer, classify = self.rx, self.observer, self.codec.classify
             for frame in frames:
-                if frame.arbitration_id == sample_id and not (frame.is_error_frame or frame.is_remote_frame
-                                                              or frame.is_extended_id):
-                    try:
-                        rec = decode_sample(frame.data)
-                    except ProtocolError as err:
-                        rec, reason = None, err.reason
-                    else:
-                        reason = "ok"
-                else:
-                    rec, reason = self.codec.classify(frame)
+                rec, reason = classify(frame)
                 if observer is not None:
                     observer(reason if rec is None else self._names[frame.arbitration_id], rec, frame.timestamp)
                 if rec is None:
@@ -154,11 +141,8 @@ class RigInterface:
             self._io_faults = faults
         tx_failures = self.tx_failures_in_row
         theta = x = 0.0
-        if sample is not None:  # calibrate() and its wrap_angle, written out (test_nodes holds them equal)
-            enc = self.enc
-            x = enc.cart_sign * (sample.cart_count + 0.5) * enc.cart_m_per_count + enc.cart_offset_m
-            theta = enc.pend_sign * (sample.pend_count + 0.5) * enc.pend_rad_per_count + enc.pend_offset_rad
-            theta = theta - _TWO_PI * _floor((theta + _PI) / _TWO_PI)
+        if sample is not None:
+            theta, x = calibrate(self.enc, sample)
             self.last_sample, self.last_sample_time = sample, sample_time
         # every field set on a bare Reading: a call with 16 keywords costs four times this (test_nodes checks
         # that no field is left out)
@@ -179,7 +163,7 @@ class RigInterface:
         except ValueError:
             self.tx["refused_value"] += 1
             data = self._encode_command(0.0, False, counter, sample_ref)
-        self.command_counter = (counter + 1) % self._command_modulo  # next_counter, its width from the DBC
+        self.command_counter = next_counter(counter, self._command_bits)  # the counter's width from the DBC
         ok = self.io.send(self._command_id, data)
         self.tx_failures_in_row = 0 if ok else self.tx_failures_in_row + 1
         self.tx["MotorCommand" if ok else "MotorCommand_failed"] += 1

@@ -20,6 +20,7 @@ from typing import IO
 
 import numpy as np
 
+from hil.control.angles import wrap_angle
 from hil.control.controller import Mode
 
 COLUMNS = (
@@ -34,9 +35,8 @@ DEFAULT_WINDOW_S = 30.0  # run time kept in memory for the plot [s]
 FLUSH_PERIOD_S = 1.0  # the telemetry file is flushed at least this often, in run time [s]
 
 _BALANCING = int(Mode.BALANCING)
-_TWO_PI = 2.0 * math.pi  # wrap_angle's constant: the same wrapped angle, bit for bit, without the call
-_PI = math.pi
-_floor, _log10 = math.floor, math.log10
+_TWO_PI = 2.0 * math.pi
+_log10 = math.log10
 _SETTLE_BAND = math.radians(0.5)  # as hil.app.outcome.SETTLE_BAND (the node layer sits below app)
 
 
@@ -128,7 +128,7 @@ class RunStats:
                 self.min_abs_x_meas = a
         truth = self.truth
         theta = row[16] if truth else row[4]  # the estimate runs over the full circle while swinging
-        theta = theta - _TWO_PI * _floor((theta + _PI) / _TWO_PI)  # wrap_angle, written out
+        theta = wrap_angle(theta)
         x = row[18] if truth else row[6]
         self.final_theta, self.final_x = theta, x
         a = abs(theta)

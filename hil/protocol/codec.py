@@ -296,7 +296,7 @@ class _MessageCodec:
 
     def _compile(self) -> tuple[Callable[[Record], bytes], Callable[[bytes | bytearray], Record]]:
         names = [f.name for f in fields(self.record)]
-        namespace: dict[str, object] = {"ProtocolError": ProtocolError, "record": self.record, "table": _CRC_TABLE,
+        namespace: dict[str, object] = {"ProtocolError": ProtocolError, "record": self.record,
                                         "refuse": self.refuse, "new": object.__new__}
         namespace.update({f"set{i}": getattr(self.record, name).__set__ for i, name in enumerate(names)})
         source = self.source()  # (fills crc_tables)
@@ -373,11 +373,6 @@ class Codec:
         looked up once for a sender's hot path; ``encode`` raises as :meth:`encode` does."""
         mc = self._by_type[record_type]
         return mc.frame_id, mc.encode
-
-    def decoder(self, record_type: type) -> Callable[[bytes | bytearray], Record]:
-        """``decode(payload) -> record`` of a record type with one message (not Heartbeat), for a receiver's
-        hot path: :meth:`decode` without the ID's look-up; raises :class:`ProtocolError` as it does."""
-        return self._by_type[record_type].decode
 
     def values_encoder(self, record_type: type) -> tuple[int, Callable[..., bytes]]:
         """As :meth:`encoder`, with ``encode(*fields) -> payload`` taking the record's fields in their order

@@ -35,8 +35,7 @@ class RollingCounter:
 
     def check(self, value: int) -> str:
         """``ok``, ``repeat``, ``late`` or ``jump``; on ``ok`` the counter is taken and lost frames added up."""
-        last = self.last  # advance(), written out: every received frame comes here
-        step = 1 if last is None else (value - last) % (1 << self.bits)
+        step = self.advance(value)
         if step == 0:
             return "repeat"
         if step > self.max_gap:

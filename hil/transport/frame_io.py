@@ -108,7 +108,6 @@ class FrameIO:
         self._sent_ids: set[int] = set()  # only frames on these IDs can be our own echoes
         # hil-inproc hands a bus its own frames only with receive_own_messages: no echo to watch for
         self._echoes = not isinstance(bus, InProcessBus) or bus.receive_own_messages
-        self._inproc = type(bus) is InProcessBus  # drain() may take its queue straight
         self.stats: Counter[str] = Counter()
         self.last_error: str | None = None
         self.last_tx_error: str | None = None
@@ -168,27 +167,53 @@ class FrameIO:
             try:
                 msg = self.bus.recv(timeout=timeout)
             except (can.CanError, OSError, ValueError) as err:
-                self.stats["rx_fault"] += 1
-                self.last_error = f"recv: {err}"
+                self._rx_fault(err)
                 return None
             if msg is None:
                 return None
-            if not msg.is_error_frame:
-                if self.accept_ids is not None and msg.arbitration_id not in self.accept_ids:
-                    self.stats["rx_filtered"] += 1
-                elif msg.arbitration_id in self._sent_ids and \
-                        (msg.arbitration_id, bytes(msg.data)) in self._sent_recently:
-                    self.stats["rx_own_echo"] += 1
-                else:
-                    break
-            else:
-                break
+            if self._take(msg):
+                return msg
             if timeout:  # keep waiting for a wanted frame, up to the original timeout
                 deadline = deadline or time.perf_counter() + timeout
                 timeout = max(0.0, deadline - time.perf_counter())
-        self.stats["rx"] += 1
+
+    def drain(self) -> list[can.Message]:
+        """Every frame received by now, oldest first, filtered, counted and stamped as :meth:`recv` does, in
+        one call (a cycle's read): through the bus's own ``drain`` where it has one (hil-inproc: its whole
+        queue at once), else :meth:`recv` until it returns None."""
+        take_all = getattr(self.bus, "drain", None)
+        if take_all is None:
+            out = []
+            while (msg := self.recv(0.0)) is not None:
+                out.append(msg)
+            return out
+        try:
+            frames = take_all()
+        except (can.CanError, OSError, ValueError) as err:
+            self._rx_fault(err)
+            return []
+        take = self._take
+        return [msg for msg in frames if take(msg)]
+
+    def _rx_fault(self, err: Exception) -> None:
+        self.stats["rx_fault"] += 1
+        self.last_error = f"recv: {err}"
+
+    def _take(self, msg: can.Message) -> bool:
+        """A frame from the backend: False (counted) when it is filtered out or our own echo, else counted,
+        stamped on the loop's clock, shown to the listener, and True."""
+        stats = self.stats
+        if not msg.is_error_frame:
+            arb = msg.arbitration_id
+            if self.accept_ids is not None and arb not in self.accept_ids:
+                stats["rx_filtered"] += 1
+                return False
+            if arb in self._sent_ids and (arb, bytes(msg.data)) in self._sent_recently:
+                stats["rx_own_echo"] += 1
+                return False
+        stats["rx"] += 1
         if msg.is_error_frame:
-            self.stats["rx_error_frames"] += 1
+            stats["rx_error_frames"] += 1
         if self._backend_offset is not None:
             self.last_backend_time = msg.timestamp - self._backend_offset
             if msg.arbitration_id == self.arrival_id and not msg.is_error_frame:
@@ -199,49 +224,7 @@ class FrameIO:
             msg.timestamp = self._time_source()
         if self.listener is not None:
             self.listener.on_message_received(msg)
-        return msg
-
-    def drain(self) -> list[can.Message]:
-        """Every frame received by now, oldest first: what :meth:`recv` with timeout 0 returns one call at a
-        time until it returns None, filtered, counted and stamped the same, in one call (a cycle's read).
-
-        On hil-inproc without bus filters, backend stamps or a listener the frames are taken straight off
-        the bus's queue (no call per frame, none for the empty queue at the end); else through :meth:`recv`.
-        """
-        bus = self.bus
-        if not self._inproc or bus._filters is not None or self._backend_offset is not None \
-                or self._bus_time_offset is not None or self.listener is not None:
-            out = []
-            while (msg := self.recv(0.0)) is not None:
-                out.append(msg)
-            return out
-        queue = bus._queue
-        if not queue:
-            if bus._is_shutdown:  # recv's error, counted as recv counts it
-                self.recv(0.0)
-            return []
-        out = []
-        stats, accept, sent_ids, time_source = self.stats, self.accept_ids, self._sent_ids, self._time_source
-        while queue:
-            try:
-                msg = queue.popleft()
-            except IndexError:  # another thread took it
-                break
-            if not msg.is_error_frame:
-                arb = msg.arbitration_id
-                if accept is not None and arb not in accept:
-                    stats["rx_filtered"] += 1
-                    continue
-                if arb in sent_ids and (arb, bytes(msg.data)) in self._sent_recently:
-                    stats["rx_own_echo"] += 1
-                    continue
-            stats["rx"] += 1  # recv's bookkeeping, for a FrameIO without backend stamps or a listener
-            if msg.is_error_frame:
-                stats["rx_error_frames"] += 1
-            if time_source is not None:
-                msg.timestamp = time_source()
-            out.append(msg)
-        return out
+        return True
 
     def state(self) -> str:
         """The bus state as python-can reports it (``active``, ``passive``, ``error``/bus-off)."""

@@ -17,7 +17,7 @@ The frame contract (frames are immutable in practice):
   with ``receive_own_messages``). Thread-safe: ``recv`` with a timeout blocks until a frame arrives.
 - ``can_filters`` are honoured in software: ``recv`` skips frames that do not match and, unlike
   python-can's generic loop, keeps draining after one (``recv(0)`` is None only when no matching frame
-  is queued).
+  is queued); ``drain()`` returns every queued matching frame at once (a lock-step cycle's read).
 - ``rx_queue_size`` > 0 bounds each receive queue: a full queue drops its oldest frame (a receive
   overrun), the sender never blocks. 0 (the default) is unbounded.
 """
@@ -115,11 +115,7 @@ class InProcessBus(can.BusABC):
         peers = self._peers
         if not peers:
             return
-        first = peers[0]  # _deliver written out for the first receiver: the lock-step sim has just one
-        first._queue.append(msg)
-        if first._waiting:
-            with first._cond:
-                first._cond.notify()
+        peers[0]._deliver(msg)  # the first receiver takes the sent object itself, the others a copy
         for peer in peers[1:]:
             peer._deliver(_copy(msg))
 
@@ -139,6 +135,23 @@ class InProcessBus(can.BusABC):
         if timeout is not None and timeout <= 0:
             return None
         return self._wait(timeout)
+
+    def drain(self) -> list[can.Message]:
+        """Every queued frame that passes the filters, oldest first, without waiting (``recv(0)`` until None,
+        in one call); raises as :meth:`recv` does once the bus is shut down and nothing is queued."""
+        queue = self._queue
+        if not queue and self._is_shutdown:
+            raise can.CanOperationError("the bus is shut down")
+        out = []
+        filtered = self._filters is not None
+        while queue:
+            try:
+                msg = queue.popleft()
+            except IndexError:  # another thread took it
+                break
+            if not filtered or self._matches_filters(msg):
+                out.append(msg)
+        return out
 
     def _wait(self, timeout: float | None) -> can.Message | None:
         deadline = None if timeout is None else time.monotonic() + timeout
