@@ -22,6 +22,8 @@ from typing import Any
 
 import can
 
+from firmware_sim import accel
+
 # bits after the CRC, never stuffed: CRC delimiter, ACK slot, ACK delimiter, 7 EOF, 3 interframe space
 _TAIL_BITS = 13
 # an error frame as the wire sees it: 6-bit error flag, 8-bit delimiter, interframe space
@@ -250,6 +252,11 @@ def data_frame_bits(arbitration_id: int, data: bytes) -> int:
             e = run[e + byte]
     e = run[e + (crc >> 7)]
     return bits + ((e >> 8) & 31) + (_STUFF7_ROWS[(e >> 13) * 128 + (crc & 0x7F)] & 7)
+
+
+python_data_frame_bits = data_frame_bits
+if accel.kernels is not None:  # the same count compiled, a bit at a time (the tests hold the two equal)
+    data_frame_bits = accel.kernels.data_frame_bits
 
 
 def message_bits(msg: can.Message, *, worst_case: bool = False) -> int:

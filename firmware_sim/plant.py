@@ -31,6 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from firmware_sim import accel
 from hil.params import CartPole, Drive, RigParams
 
 # state: (theta [rad], theta_dot [rad/s], x [m], x_dot [m/s])
@@ -196,7 +197,12 @@ def compile_free_steps(c: Coefficients, fr: Friction, drive: Drive, i_limit: flo
     scope: dict[str, object] = {"sin": math.sin, "cos": math.cos, "ceil": math.ceil, "nan": math.nan, "inf": math.inf}
     src = free_step_source(c, fr, drive, i_limit, x_stop=x_stop, max_step=max_step)
     exec(compile(src, "<free step>", "exec"), scope)
-    return scope["make"](phis, cache)  # type: ignore[operator, no-any-return]
+    step, run = scope["make"](phis, cache)  # type: ignore[operator]
+    if accel.kernels is not None:  # the same run compiled: the same operations in the same order
+        kf, ke = float(motor_force(drive, 1.0)), float(back_emf(drive, 1.0))
+        run = accel.kernels.FreeRun(*(float(v) for v in c), float(fr.pivot_damping), kf, ke, float(drive.R),
+                                    float(drive.L), float(i_limit), float(x_stop), float(max_step), phis, cache)
+    return step, run
 
 
 def free_step_source(c: Coefficients, fr: Friction, drive: Drive, i_limit: float, *, x_stop: float = math.inf,

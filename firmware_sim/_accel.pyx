@@ -1,0 +1,195 @@
+# cython: language_level=3, boundscheck=False, wraparound=False
+"""Compiled twins of the lock-step loop's two arithmetic kernels (built at install when a C compiler is there).
+
+- :class:`FreeRun`: the plant's frictionless advance, the generated ``run`` of
+  :func:`firmware_sim.plant.free_step_source` for any constants (they are fields here, not literals).
+- :func:`data_frame_bits`: :func:`firmware_sim.bus_timing.frame_bits` of an 11-bit data frame.
+
+Each does the same IEEE double / integer operations in the same order as its Python original (compiled
+with ``-ffp-contract=off``: no fused multiply-adds), so a run gives the same numbers to the last bit with
+or without this module; the tests hold them equal. ``HIL_ACCEL=0`` in the environment leaves it unused.
+"""
+
+from libc.math cimport ceil, cos, fabs, sin
+
+
+cdef class FreeRun:
+    """``run(s, dt, voltage, disturbance) -> substeps left`` on a :class:`~firmware_sim.plant.PlantState`.
+
+    Constants as :func:`~firmware_sim.plant.free_step_source` takes them: the coefficients (a11 [kg],
+    ml [kg m], jp [kg m^2], mgl [N m], b [N s/m]), pivot damping [N m s/rad], force per ampere kf [N/A],
+    back-EMF per speed ke [V s/m], R [ohm], L [H] (0: quasi-static current), the current limit [A] (not > 0:
+    none), the half travel x_stop [m] and the substep bound max_step [s]. ``phis(h)`` and its ``cache``
+    dict are the plant's electrical factors (used only when L > 0).
+    """
+
+    cdef double a11, ml, jp, mgl, b, pd, kf, ke, R, L, lim, x_stop, max_step
+    cdef bint inductive, limited
+    cdef object phis
+    cdef dict cache
+
+    def __init__(self, double a11, double ml, double jp, double mgl, double b, double pd, double kf, double ke,
+                 double R, double L, double lim, double x_stop, double max_step, phis, dict cache):
+        self.a11, self.ml, self.jp, self.mgl, self.b, self.pd = a11, ml, jp, mgl, b, pd
+        self.kf, self.ke, self.R, self.L, self.lim = kf, ke, R, L, lim
+        self.x_stop, self.max_step = x_stop, max_step
+        self.inductive, self.limited = L > 0, lim > 0
+        self.phis, self.cache = phis, cache
+
+    cdef inline double _clamp(self, double value):
+        if not self.limited:
+            return value
+        if not value <= self.lim:
+            return self.lim
+        if value < -self.lim:
+            return -self.lim
+        return value
+
+    cdef inline double _quasi(self, double voltage, double v):
+        return self._clamp((voltage - self.ke * v) / self.R)
+
+    def __call__(self, s, double dt, double voltage, double disturbance):
+        if dt <= 0:
+            return -1
+        cdef double nf = ceil(dt / self.max_step - 1e-9)
+        if nf != nf:
+            raise ValueError("cannot convert float NaN to integer")
+        if not nf < 9.2e18:
+            raise OverflowError("cannot convert float infinity to integer")
+        cdef long long n = <long long>nf
+        if n < 1:
+            n = 1
+        cdef double h = dt / <double>n
+        cdef double hh2 = 0.5 * h
+        cdef double e2 = 0.0, p1h = 0.0, ez = 0.0, c1 = 0.0, c23 = 0.0, c4 = 0.0, hh = 0.0
+        if self.inductive:
+            got = self.cache.get(h)
+            if got is None:
+                got = self.phis(h)
+            e2, p1h, ez, c1, c23, c4 = got
+            hh = hh2 * p1h
+        cdef double a11 = self.a11, ml = self.ml, jp = self.jp, mgl = self.mgl, b = self.b, pd = self.pd
+        cdef double kf = self.kf, ke = self.ke, L = self.L, x_stop = self.x_stop
+        cdef bint inductive = self.inductive
+        cdef double th = s.theta, w = s.theta_dot, x = s.x, v = s.x_dot, i = s.current, t = s.t
+        cdef double sn, r1, r2, a12, det, a1, b1, a2, b2, a3, b3, a4, b4
+        cdef double th2, w2, v2, i2, th3, w3, v3, i3, th4, w4, v4, i4, n1 = 0.0, n2, n3, n4, k, v_new, i_new
+        cdef double th_new, w_new, x_new
+        cdef long long left = -1
+        while n:
+            n -= 1
+            if not inductive:
+                i = self._quasi(voltage, v)
+            sn = sin(th)
+            r1 = kf * i + disturbance - b * v + ml * w * w * sn
+            r2 = mgl * sn - pd * w
+            a12 = ml * cos(th)
+            det = a11 * jp - a12 * a12
+            a1, b1 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+
+            th2, w2, v2 = th + hh2 * w, w + hh2 * a1, v + hh2 * b1
+            if inductive:
+                n1 = (voltage - ke * v) / L
+                i2 = self._clamp(e2 * i + hh * n1)
+            else:
+                i2 = self._quasi(voltage, v2)
+            sn = sin(th2)
+            r1 = kf * i2 + disturbance - b * v2 + ml * w2 * w2 * sn
+            r2 = mgl * sn - pd * w2
+            a12 = ml * cos(th2)
+            det = a11 * jp - a12 * a12
+            a2, b2 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+
+            th3, w3, v3 = th + hh2 * w2, w + hh2 * a2, v + hh2 * b2
+            if inductive:
+                n2 = (voltage - ke * v2) / L
+                i3 = self._clamp(e2 * i + hh * n2)
+            else:
+                i3 = self._quasi(voltage, v3)
+            sn = sin(th3)
+            r1 = kf * i3 + disturbance - b * v3 + ml * w3 * w3 * sn
+            r2 = mgl * sn - pd * w3
+            a12 = ml * cos(th3)
+            det = a11 * jp - a12 * a12
+            a3, b3 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+
+            th4, w4, v4 = th + h * w3, w + h * a3, v + h * b3
+            if inductive:
+                n3 = (voltage - ke * v3) / L
+                i4 = self._clamp(e2 * i2 + hh * (2.0 * n3 - n1))
+            else:
+                i4 = self._quasi(voltage, v4)
+            sn = sin(th4)
+            r1 = kf * i4 + disturbance - b * v4 + ml * w4 * w4 * sn
+            r2 = mgl * sn - pd * w4
+            a12 = ml * cos(th4)
+            det = a11 * jp - a12 * a12
+            a4, b4 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+
+            k = h / 6.0
+            v_new = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+            if inductive:
+                n4 = (voltage - ke * v4) / L
+                i_new = self._clamp(ez * i + h * (c1 * n1 + c23 * (n2 + n3) + c4 * n4))
+            else:
+                i_new = self._quasi(voltage, v_new)
+            th_new = th + k * (w + 2.0 * w2 + 2.0 * w3 + w4)
+            w_new = w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            x_new = x + k * (v + 2.0 * v2 + 2.0 * v3 + v4)
+            th, w, x, v, i = th_new, w_new, x_new, v_new, i_new
+            t += h
+            if not -x_stop < x < x_stop:
+                left = n
+                break
+        s.theta, s.theta_dot, s.x, s.x_dot, s.current, s.t = th, w, x, v, i, t
+        s.stuck = s.pivot_stuck = False
+        if not self.limited:
+            s.current_limited = False
+        elif inductive:
+            s.current_limited = fabs(i) >= self.lim
+        else:
+            s.current_limited = fabs((voltage - ke * v) / self.R) >= self.lim
+        return left
+
+
+cdef unsigned int _CRC15_POLY = 0x4599
+
+
+def data_frame_bits(arbitration_id, data):
+    """Bits an 11-bit classic data frame with payload ``data`` (bytes-like, <= 8 bytes) occupies the bus:
+    start of frame through interframe space, its real stuff bits included (longer payloads go to
+    :func:`firmware_sim.bus_timing.frame_bits`)."""
+    cdef bytes payload = data if type(data) is bytes else bytes(data)
+    cdef Py_ssize_t n = len(payload)
+    if n > 8:
+        from firmware_sim.bus_timing import frame_bits
+        return frame_bits(arbitration_id, payload)
+    cdef const unsigned char* p = payload
+    # SOF, ID, RTR, IDE, r0 (all dominant but the ID), DLC: 19 bits, most significant first
+    cdef unsigned long long head = (<unsigned long long>(arbitration_id & 0x7FF) << 7) | <unsigned long long>n
+    cdef unsigned int crc = 0, bit, last = 0, run = 0, stuff = 0
+    cdef int j, b
+    cdef Py_ssize_t m
+    # the stuffed part: header, data, then the CRC (computed over header and data first)
+    for j in range(18, -1, -1):
+        bit = (head >> j) & 1
+        crc = ((crc << 1) & 0x7FFF) ^ (_CRC15_POLY if bit ^ ((crc >> 14) & 1) else 0)
+    for m in range(n):
+        for j in range(7, -1, -1):
+            bit = (p[m] >> j) & 1
+            crc = ((crc << 1) & 0x7FFF) ^ (_CRC15_POLY if bit ^ ((crc >> 14) & 1) else 0)
+    for b in range(19 + 8 * n + 15):
+        if b < 19:
+            bit = (head >> (18 - b)) & 1
+        elif b < 19 + 8 * n:
+            bit = (p[(b - 19) >> 3] >> (7 - ((b - 19) & 7))) & 1
+        else:
+            bit = (crc >> (14 - (b - 19 - 8 * n))) & 1
+        if run and bit == last:
+            run += 1
+        else:
+            last, run = bit, 1
+        if run == 5:  # a stuff bit of the other value, which starts a run of its own
+            stuff += 1
+            last, run = 1 - bit, 1
+    return 19 + 8 * n + 15 + stuff + 13
