@@ -10,7 +10,7 @@ with ``-ffp-contract=off``: no fused multiply-adds), so a run gives the same num
 or without this module; the tests hold them equal. ``HIL_ACCEL=0`` in the environment leaves it unused.
 """
 
-from libc.math cimport ceil, cos, fabs, sin
+from libc.math cimport ceil, cos, exp, expm1, fabs, sin
 
 
 cdef class FreeRun:
@@ -19,22 +19,41 @@ cdef class FreeRun:
     Constants as :func:`~firmware_sim.plant.free_step_source` takes them: the coefficients (a11 [kg],
     ml [kg m], jp [kg m^2], mgl [N m], b [N s/m]), pivot damping [N m s/rad], force per ampere kf [N/A],
     back-EMF per speed ke [V s/m], R [ohm], L [H] (0: quasi-static current), the current limit [A] (not > 0:
-    none), the half travel x_stop [m] and the substep bound max_step [s]. ``phis(h)`` and its ``cache``
-    dict are the plant's electrical factors (used only when L > 0).
+    none), the half travel x_stop [m] and the substep bound max_step [s]. ``cache`` is the plant's dict of
+    electrical factors by h (``Plant._phi_cache``): looked up first, and what is computed here goes into it.
     """
 
     cdef double a11, ml, jp, mgl, b, pd, kf, ke, R, L, lim, x_stop, max_step
     cdef bint inductive, limited
-    cdef object phis
     cdef dict cache
 
     def __init__(self, double a11, double ml, double jp, double mgl, double b, double pd, double kf, double ke,
-                 double R, double L, double lim, double x_stop, double max_step, phis, dict cache):
+                 double R, double L, double lim, double x_stop, double max_step, dict cache):
         self.a11, self.ml, self.jp, self.mgl, self.b, self.pd = a11, ml, jp, mgl, b, pd
         self.kf, self.ke, self.R, self.L, self.lim = kf, ke, R, L, lim
         self.x_stop, self.max_step = x_stop, max_step
         self.inductive, self.limited = L > 0, lim > 0
-        self.phis, self.cache = phis, cache
+        self.cache = cache
+
+    cdef tuple _phis(self, double h):
+        """:meth:`firmware_sim.plant.Plant._phis` for an h not in the cache: computed and cached the same way."""
+        cdef double z = -h * self.R / self.L
+        cdef double hz = 0.5 * z
+        cdef double p1, p2, p3, q1, e2
+        if fabs(hz) >= 0.5:
+            p1 = expm1(z) / z
+            p2 = (p1 - 1.0) / z
+            p3 = (p2 - 0.5) / z
+            q1 = expm1(hz) / hz
+        else:
+            p1, p2, p3 = _phi(z, 1)
+            q1 = _phi(hz, 0)[0]
+        e2 = exp(hz)
+        got = (e2, q1, e2 * e2, p1 - 3.0 * p2 + 4.0 * p3, 2.0 * p2 - 4.0 * p3, 4.0 * p3 - p2)
+        if len(self.cache) > 64:
+            self.cache.clear()
+        self.cache[h] = got
+        return got
 
     cdef inline double _clamp(self, double value):
         if not self.limited:
@@ -65,7 +84,7 @@ cdef class FreeRun:
         if self.inductive:
             got = self.cache.get(h)
             if got is None:
-                got = self.phis(h)
+                got = self._phis(h)
             e2, p1h, ez, c1, c23, c4 = got
             hh = hh2 * p1h
         cdef double a11 = self.a11, ml = self.ml, jp = self.jp, mgl = self.mgl, b = self.b, pd = self.pd
@@ -150,6 +169,31 @@ cdef class FreeRun:
         else:
             s.current_limited = fabs((voltage - ke * v) / self.R) >= self.lim
         return left
+
+
+cdef tuple _phi(double z, bint all_three):
+    """:func:`firmware_sim.plant.phi` (for abs(z) < 0.5 its series, the same terms in the same order); only
+    phi1 unless ``all_three``."""
+    cdef double out[3]
+    cdef double term, total, p1, p2
+    cdef int k, j
+    cdef double starts[3]
+    if not fabs(z) < 0.5:
+        p1 = expm1(z) / z
+        p2 = (p1 - 1.0) / z
+        if not all_three:
+            return (p1,)
+        return (p1, p2, (p2 - 0.5) / z)
+    starts[0], starts[1], starts[2] = 1.0, 0.5, 1.0 / 6.0
+    for k in range(1, 4 if all_three else 2):
+        term, total = starts[k - 1], 0.0
+        for j in range(16):
+            total += term
+            term *= z / <double>(j + k + 1)
+        out[k - 1] = total
+    if not all_three:
+        return (out[0],)
+    return (out[0], out[1], out[2])
 
 
 cdef unsigned int _CRC15_POLY = 0x4599

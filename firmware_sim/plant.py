@@ -201,7 +201,7 @@ def compile_free_steps(c: Coefficients, fr: Friction, drive: Drive, i_limit: flo
     if accel.kernels is not None:  # the same run compiled: the same operations in the same order
         kf, ke = float(motor_force(drive, 1.0)), float(back_emf(drive, 1.0))
         run = accel.kernels.FreeRun(*(float(v) for v in c), float(fr.pivot_damping), kf, ke, float(drive.R),
-                                    float(drive.L), float(i_limit), float(x_stop), float(max_step), phis, cache)
+                                    float(drive.L), float(i_limit), float(x_stop), float(max_step), cache)
     return step, run
 
 

@@ -57,6 +57,8 @@ def test_the_compiled_free_run_is_the_generated_python_one_bit_for_bit(th, w, x,
         assert dataclasses.astuple(compiled.s) == dataclasses.astuple(python.s)
         if got >= 0:  # at an end stop: the general substeps take over from here
             break
+    for h, factors in compiled._phi_cache.items():  # the electrical factors it computed are the plant's
+        assert factors == python._phis(h)
 
 
 @needs_kernels
