@@ -10,6 +10,7 @@ with ``-ffp-contract=off``: no fused multiply-adds), so a run gives the same num
 or without this module; the tests hold them equal. ``HIL_ACCEL=0`` in the environment leaves it unused.
 """
 
+cimport cython
 from libc.math cimport ceil, cos, exp, expm1, fabs, sin
 
 
@@ -64,6 +65,17 @@ cdef class FreeRun:
             return -self.lim
         return value
 
+    @cython.cdivision(True)  # det > 0: M > 0 and J > 0 (params.validate), so (M + m)(J + m l^2) > (m l)^2
+    cdef inline void _slopes(self, double th, double w, double v, double i, double disturbance, double* a,
+                             double* b) noexcept:
+        """The accelerations (theta_dd, x_dd) at one RK4 stage, as the generated stage computes them."""
+        cdef double sn = sin(th)
+        cdef double r1 = self.kf * i + disturbance - self.b * v + self.ml * w * w * sn
+        cdef double r2 = self.mgl * sn - self.pd * w
+        cdef double a12 = self.ml * cos(th)
+        cdef double det = self.a11 * self.jp - a12 * a12
+        a[0], b[0] = (self.a11 * r2 - a12 * r1) / det, (self.jp * r1 - a12 * r2) / det
+
     cdef inline double _quasi(self, double voltage, double v):
         return self._clamp((voltage - self.ke * v) / self.R)
 
@@ -87,11 +99,10 @@ cdef class FreeRun:
                 got = self._phis(h)
             e2, p1h, ez, c1, c23, c4 = got
             hh = hh2 * p1h
-        cdef double a11 = self.a11, ml = self.ml, jp = self.jp, mgl = self.mgl, b = self.b, pd = self.pd
-        cdef double kf = self.kf, ke = self.ke, L = self.L, x_stop = self.x_stop
+        cdef double ke = self.ke, L = self.L, x_stop = self.x_stop
         cdef bint inductive = self.inductive
         cdef double th = s.theta, w = s.theta_dot, x = s.x, v = s.x_dot, i = s.current, t = s.t
-        cdef double sn, r1, r2, a12, det, a1, b1, a2, b2, a3, b3, a4, b4
+        cdef double a1, b1, a2, b2, a3, b3, a4, b4
         cdef double th2, w2, v2, i2, th3, w3, v3, i3, th4, w4, v4, i4, n1 = 0.0, n2, n3, n4, k, v_new, i_new
         cdef double th_new, w_new, x_new
         cdef long long left = -1
@@ -99,12 +110,7 @@ cdef class FreeRun:
             n -= 1
             if not inductive:
                 i = self._quasi(voltage, v)
-            sn = sin(th)
-            r1 = kf * i + disturbance - b * v + ml * w * w * sn
-            r2 = mgl * sn - pd * w
-            a12 = ml * cos(th)
-            det = a11 * jp - a12 * a12
-            a1, b1 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+            self._slopes(th, w, v, i, disturbance, &a1, &b1)
 
             th2, w2, v2 = th + hh2 * w, w + hh2 * a1, v + hh2 * b1
             if inductive:
@@ -112,12 +118,7 @@ cdef class FreeRun:
                 i2 = self._clamp(e2 * i + hh * n1)
             else:
                 i2 = self._quasi(voltage, v2)
-            sn = sin(th2)
-            r1 = kf * i2 + disturbance - b * v2 + ml * w2 * w2 * sn
-            r2 = mgl * sn - pd * w2
-            a12 = ml * cos(th2)
-            det = a11 * jp - a12 * a12
-            a2, b2 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+            self._slopes(th2, w2, v2, i2, disturbance, &a2, &b2)
 
             th3, w3, v3 = th + hh2 * w2, w + hh2 * a2, v + hh2 * b2
             if inductive:
@@ -125,12 +126,7 @@ cdef class FreeRun:
                 i3 = self._clamp(e2 * i + hh * n2)
             else:
                 i3 = self._quasi(voltage, v3)
-            sn = sin(th3)
-            r1 = kf * i3 + disturbance - b * v3 + ml * w3 * w3 * sn
-            r2 = mgl * sn - pd * w3
-            a12 = ml * cos(th3)
-            det = a11 * jp - a12 * a12
-            a3, b3 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+            self._slopes(th3, w3, v3, i3, disturbance, &a3, &b3)
 
             th4, w4, v4 = th + h * w3, w + h * a3, v + h * b3
             if inductive:
@@ -138,12 +134,7 @@ cdef class FreeRun:
                 i4 = self._clamp(e2 * i2 + hh * (2.0 * n3 - n1))
             else:
                 i4 = self._quasi(voltage, v4)
-            sn = sin(th4)
-            r1 = kf * i4 + disturbance - b * v4 + ml * w4 * w4 * sn
-            r2 = mgl * sn - pd * w4
-            a12 = ml * cos(th4)
-            det = a11 * jp - a12 * a12
-            a4, b4 = (a11 * r2 - a12 * r1) / det, (jp * r1 - a12 * r2) / det
+            self._slopes(th4, w4, v4, i4, disturbance, &a4, &b4)
 
             k = h / 6.0
             v_new = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
