@@ -387,6 +387,12 @@ class Plant:
         self._accel = compile_accelerations(self.coef, self.fr, self.drive, self.i_limit)
         self._free_step, self._free_run = compile_free_steps(self.coef, self.fr, self.drive, self.i_limit, self._phis,
                                                              self.x_stop, max_step, self._phi_cache)
+        self._step: Callable[[Full, float, float, float, tuple[int, int]], Full] = self._step_py
+        if accel.kernels is not None:
+            self._step = accel.kernels.Step(*(float(v) for v in self.coef), float(self.fr.pivot_damping),
+                                            float(self.kf), float(self.ke), float(self.drive.R), float(self.drive.L),
+                                            float(self.i_limit), float(self.fr.coulomb),
+                                            float(self.fr.pivot_coulomb), self._phi_cache)
 
     # -- stick/slip modes ---------------------------------------------------------------------------
     def _modes(self, y: Full, voltage: float, disturbance: float) -> tuple[int, int]:
@@ -441,8 +447,10 @@ class Plant:
         return got
 
     # -- one step in a fixed mode -------------------------------------------------------------------
-    def _step(self, y: Full, h: float, voltage: float, disturbance: float, modes: tuple[int, int]) -> Full:
-        """One ETDRK4 step of length h [s] in fixed stick/slip modes (classical RK4 for the mechanics)."""
+    def _step_py(self, y: Full, h: float, voltage: float, disturbance: float, modes: tuple[int, int]) -> Full:
+        """One ETDRK4 step of length h [s] in fixed stick/slip modes (classical RK4 for the mechanics).
+
+        ``self._step`` is this, or its compiled twin ``_accel.Step`` (the same operations in the same order)."""
         mech, lim, L = self._accel, self.i_limit, self.drive.L
         cart, pivot = modes
         th, w, x, v, i = y

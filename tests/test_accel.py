@@ -1,5 +1,5 @@
 """The compiled kernels (firmware_sim/_accel.pyx) are built, and they compute what the Python code computes,
-bit for bit: the plant's frictionless advance and a data frame's bit count."""
+bit for bit: the plant's frictionless advance, its step in stick/slip modes and a data frame's bit count."""
 
 from __future__ import annotations
 
@@ -24,6 +24,7 @@ def test_the_compiled_kernels_are_built_and_used():
     assert accel.kernels is not None, f"firmware_sim._accel: {accel.status}"
     assert bus_timing.data_frame_bits is accel.kernels.data_frame_bits
     assert isinstance(Plant(rig())._free_run, accel.kernels.FreeRun)
+    assert isinstance(Plant(rig())._step, accel.kernels.Step)
 
 
 def python_plant(*args, **kwargs) -> Plant:
@@ -62,6 +63,23 @@ def test_the_compiled_free_run_is_the_generated_python_one_bit_for_bit(th, w, x,
 
 
 @needs_kernels
+@settings(max_examples=300, deadline=None)
+@given(th=st.floats(-7.0, 7.0), w=st.floats(-50.0, 50.0), x=st.floats(-0.3, 0.3), v=st.floats(-3.0, 3.0),
+       i=st.floats(-5.0, 5.0), voltage=st.floats(-24.0, 24.0), disturbance=st.floats(-5.0, 5.0),
+       h=st.floats(1e-7, 2e-3), cart=st.sampled_from([-1, 0, 1]), pivot=st.sampled_from([-1, 0, 1]),
+       inductance=st.sampled_from([0.0, 180e-6]), limit=st.sampled_from([0.0, 2.0]))
+def test_the_compiled_step_in_stick_slip_modes_is_the_python_one_bit_for_bit(th, w, x, v, i, voltage, disturbance, h,
+                                                                             cart, pivot, inductance, limit):
+    """The step a rig with dry friction takes (and retakes for each event it locates), in every mode."""
+    p = rig("cartpole.coulomb=0.4", "cartpole.stiction=0.6", "cartpole.pivot_damping=0.002",
+            "cartpole.pivot_coulomb=0.001", f"driver.current_limit={limit}", L=inductance)
+    pl = Plant(p)
+    assert isinstance(pl._step, accel.kernels.Step)
+    y, modes = (th, w, x, v, i), (cart, pivot)
+    assert pl._step(y, h, voltage, disturbance, modes) == pl._step_py(y, h, voltage, disturbance, modes)
+
+
+@needs_kernels
 @pytest.mark.parametrize("dt", [0.0, -1e-3, float("nan"), float("inf")])
 def test_the_compiled_free_run_treats_odd_steps_as_python_does(dt):
     compiled, python = Plant(rig()), python_plant(rig())
@@ -86,13 +104,15 @@ def test_the_compiled_bit_count_is_the_python_one(arb, data, kind):
 
 
 @needs_kernels
-def test_a_lockstep_run_is_the_same_with_and_without_the_kernels(monkeypatch):
+@pytest.mark.parametrize("rig_sets", [(), ("cartpole.coulomb=0.4", "cartpole.stiction=0.6",
+                                           "cartpole.pivot_coulomb=0.001")], ids=["frictionless", "dry friction"])
+def test_a_lockstep_run_is_the_same_with_and_without_the_kernels(monkeypatch, rig_sets):
     """The whole loop: telemetry and the trajectory's truth equal to the last digit (the compute timings aside)."""
     from hil.app.sim import SimConfig, run_sim
-    from hil.params import load
+    from hil.params import load, override
 
-    cfg = SimConfig(duration=1.5, theta0=0.15, seed=3, disturbance=0.3)
     p = load("default")
+    cfg = SimConfig(duration=1.5, theta0=0.15, seed=3, disturbance=0.3, rig_params=override(p, list(rig_sets)))
     fast = run_sim(p, cached_design("default"), cfg).node.telemetry
     with monkeypatch.context() as m:
         m.setattr(accel, "kernels", None)
