@@ -96,7 +96,7 @@ def test_a_sliding_cart_without_force_stops_in_finite_time_and_does_not_creep(sp
     p = rig(f"cartpole.coulomb={coulomb}", f"cartpole.stiction={1.3 * coulomb}", "cartpole.pivot_damping=0.0024")
     pl = Plant(p, theta0=HANGING)
     pl.s.x_dot = direction * speed
-    out = run(pl, 0.5)
+    out = run(pl, 1.0)  # the slowest corner (0.6 m/s against 0.2 N) stops after 0.55 s
     stopped = np.flatnonzero(out[:, 4] == 0.0)
     assert stopped.size, "the cart never stopped"
     x_stop = out[stopped[0], 3]
