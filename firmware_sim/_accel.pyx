@@ -17,32 +17,35 @@ from libc.math cimport ceil, cos, exp, expm1, fabs, sin
 
 
 cdef class _Drive:
-    """What both plant kernels share: the constants of the equations and the drive, the current's clamp and the
-    electrical factors of a step (the plant's own cache first).
+    """What both plant kernels share: the constants of the equations and the drive, the current's clamp, the
+    electrical factors of a step (the plant's own cache first) and the ETDRK4 step itself.
 
     The coefficients (a11 [kg], ml [kg m], jp [kg m^2], mgl [N m], b [N s/m]), pivot damping [N m s/rad],
     force per ampere kf [N/A], back-EMF per speed ke [V s/m], R [ohm], L [H] (0: quasi-static current), the
-    current limit [A] (not > 0: none). ``cache`` is the plant's dict of electrical factors by h
-    (``Plant._phi_cache``): looked up first, and what is computed here goes into it.
+    current limit [A] (not > 0: none), the cart's coulomb force [N] and the pivot's coulomb torque [N m].
+    ``cache`` is the plant's dict of electrical factors by h (``Plant._phi_cache``): looked up first, and what
+    is computed here goes into it.
     """
 
-    cdef double a11, ml, jp, mgl, b, pd, kf, ke, R, L, lim
+    cdef double a11, ml, jp, mgl, b, pd, kf, ke, R, L, lim, coulomb, pc
     cdef bint inductive, limited
     cdef dict cache
 
     def __init__(self, double a11, double ml, double jp, double mgl, double b, double pd, double kf, double ke,
-                 double R, double L, double lim, dict cache):
+                 double R, double L, double lim, double coulomb, double pc, dict cache):
         self.a11, self.ml, self.jp, self.mgl, self.b, self.pd = a11, ml, jp, mgl, b, pd
         self.kf, self.ke, self.R, self.L, self.lim = kf, ke, R, L, lim
-        self.inductive, self.limited = L > 0, lim > 0
+        self.coulomb, self.pc = coulomb, pc
+        self.inductive, self.limited = L > 0, lim > 0  # L >= 0 (params.validate): not inductive is L == 0
         self.cache = cache
 
-    cdef tuple _factors(self, double h):
-        """``Plant._phis(h)``: the cached factors, or computed (and cached) here."""
+    cdef int _factors(self, double h, double* f) except -1:
+        """``Plant._phis(h)`` into f[0:6]: the cached factors, or computed (and cached) here."""
         got = self.cache.get(h)
         if got is None:
-            return self._phis(h)
-        return got
+            got = self._phis(h)
+        f[0], f[1], f[2], f[3], f[4], f[5] = got
+        return 0
 
     cdef tuple _phis(self, double h):
         """:meth:`firmware_sim.plant.Plant._phis` for an h not in the cache: computed and cached the same way."""
@@ -64,7 +67,7 @@ cdef class _Drive:
         self.cache[h] = got
         return got
 
-    cdef inline double _clamp(self, double value):
+    cdef inline double _clamp(self, double value) noexcept:
         if not self.limited:
             return value
         if not value <= self.lim:
@@ -73,33 +76,90 @@ cdef class _Drive:
             return -self.lim
         return value
 
+    @cython.cdivision(True)  # det > 0 (M > 0 and J > 0: (M + m)(J + m l^2) > (m l)^2); a11, jp > 0
+    cdef inline void _accel(self, double th, double w, double v, double i, double disturbance, int cart, int pivot,
+                            bint dry, double* a, double* b) noexcept:
+        """(theta_dd, x_dd) at one stage: ``compile_accelerations``' accel in the modes (cart, pivot) when ``dry``,
+        else the frictionless stage of ``free_step_source`` (both sliding, no friction terms at all)."""
+        cdef double sn = sin(th)
+        cdef double r1 = self.kf * i + disturbance - self.b * v + self.ml * w * w * sn
+        cdef double r2 = self.mgl * sn - self.pd * w
+        cdef double a12 = self.ml * cos(th)
+        cdef double det
+        if dry:
+            r1 -= self.coulomb * cart
+            r2 -= self.pc * pivot
+        if cart and pivot:
+            det = self.a11 * self.jp - a12 * a12
+            a[0], b[0] = (self.a11 * r2 - a12 * r1) / det, (self.jp * r1 - a12 * r2) / det
+        elif cart:
+            a[0], b[0] = 0.0, r1 / self.a11
+        elif pivot:
+            a[0], b[0] = r2 / self.jp, 0.0
+        else:
+            a[0], b[0] = 0.0, 0.0
+
+    @cython.cdivision(True)  # L > 0 where divided by, R > 0, h / 6
+    cdef void _rk4(self, double* y, double h, const double* f, double voltage, double disturbance, int cart,
+                   int pivot, bint dry) noexcept:
+        """One ETDRK4 step of h [s] of y = (theta, theta_dot, x, x_dot, i), in place; f: the factors of h.
+
+        The stages in the order of ``Plant._step_py``: stage k starts from y plus its fraction of h (0, h/2,
+        h/2, h) times the slopes of stage k - 1; its current is the exponential step from the stage before's
+        back-EMF (inductive) or the quasi-static current of its speed (L = 0, as ``accel`` computes it).
+        """
+        cdef double th = y[0], w = y[1], x = y[2], v = y[3], i = y[4]
+        cdef double W[4]
+        cdef double A[4]
+        cdef double B[4]
+        cdef double V[4]
+        cdef double I[4]
+        cdef double N[4]
+        cdef double hh2 = 0.5 * h, hh = 0.0, frac, cur, k
+        cdef int j
+        if self.inductive:
+            hh = hh2 * f[1]
+        for j in range(4):
+            if j == 0:
+                W[0], V[0], cur = w, v, i
+                if not self.inductive:
+                    cur = self._clamp((voltage - self.ke * v) / self.R)
+                self._accel(th, w, v, cur, disturbance, cart, pivot, dry, &A[0], &B[0])
+            else:
+                frac = h if j == 3 else hh2
+                W[j], V[j] = w + frac * A[j - 1], v + frac * B[j - 1]
+                if self.inductive:
+                    N[j - 1] = (voltage - self.ke * V[j - 1]) / self.L
+                    cur = f[0] * (I[1] if j == 3 else i) + hh * (2.0 * N[2] - N[0] if j == 3 else N[j - 1])
+                    cur = self._clamp(cur)
+                else:
+                    cur = self._clamp((voltage - self.ke * V[j]) / self.R)
+                self._accel(th + frac * W[j - 1], W[j], V[j], cur, disturbance, cart, pivot, dry, &A[j], &B[j])
+            I[j] = cur
+        k = h / 6.0
+        y[3] = v + k * (B[0] + 2.0 * B[1] + 2.0 * B[2] + B[3])
+        if self.inductive:
+            N[3] = (voltage - self.ke * V[3]) / self.L
+            y[4] = self._clamp(f[2] * i + h * (f[3] * N[0] + f[4] * (N[1] + N[2]) + f[5] * N[3]))
+        else:
+            y[4] = self._clamp((voltage - self.ke * y[3]) / self.R)
+        y[0] = th + k * (W[0] + 2.0 * W[1] + 2.0 * W[2] + W[3])
+        y[1] = w + k * (A[0] + 2.0 * A[1] + 2.0 * A[2] + A[3])
+        y[2] = x + k * (V[0] + 2.0 * V[1] + 2.0 * V[2] + V[3])
 
 
 cdef class FreeRun(_Drive):
     """``run(s, dt, voltage, disturbance) -> substeps left`` on a :class:`~firmware_sim.plant.PlantState`: the
-    generated ``run`` of :func:`~firmware_sim.plant.free_step_source`. The constants as :class:`_Drive`, then the
-    half travel x_stop [m] and the substep bound max_step [s]."""
+    generated ``run`` of :func:`~firmware_sim.plant.free_step_source` (its substeps, the same operations). The
+    constants as :class:`_Drive` (no dry friction), then the half travel x_stop [m] and the substep bound
+    max_step [s]."""
 
     cdef double x_stop, max_step
 
     def __init__(self, double a11, double ml, double jp, double mgl, double b, double pd, double kf, double ke,
                  double R, double L, double lim, double x_stop, double max_step, dict cache):
-        _Drive.__init__(self, a11, ml, jp, mgl, b, pd, kf, ke, R, L, lim, cache)
+        _Drive.__init__(self, a11, ml, jp, mgl, b, pd, kf, ke, R, L, lim, 0.0, 0.0, cache)
         self.x_stop, self.max_step = x_stop, max_step
-
-    @cython.cdivision(True)  # det > 0: M > 0 and J > 0 (params.validate), so (M + m)(J + m l^2) > (m l)^2
-    cdef inline void _slopes(self, double th, double w, double v, double i, double disturbance, double* a,
-                             double* b) noexcept:
-        """The accelerations (theta_dd, x_dd) at one RK4 stage, as the generated stage computes them."""
-        cdef double sn = sin(th)
-        cdef double r1 = self.kf * i + disturbance - self.b * v + self.ml * w * w * sn
-        cdef double r2 = self.mgl * sn - self.pd * w
-        cdef double a12 = self.ml * cos(th)
-        cdef double det = self.a11 * self.jp - a12 * a12
-        a[0], b[0] = (self.a11 * r2 - a12 * r1) / det, (self.jp * r1 - a12 * r2) / det
-
-    cdef inline double _quasi(self, double voltage, double v):
-        return self._clamp((voltage - self.ke * v) / self.R)
 
     def __call__(self, s, double dt, double voltage, double disturbance):
         if dt <= 0:
@@ -113,71 +173,28 @@ cdef class FreeRun(_Drive):
         if n < 1:
             n = 1
         cdef double h = dt / <double>n
-        cdef double hh2 = 0.5 * h
-        cdef double e2 = 0.0, p1h = 0.0, ez = 0.0, c1 = 0.0, c23 = 0.0, c4 = 0.0, hh = 0.0
+        cdef double f[6]
         if self.inductive:
-            e2, p1h, ez, c1, c23, c4 = self._factors(h)
-            hh = hh2 * p1h
-        cdef double ke = self.ke, L = self.L, x_stop = self.x_stop
-        cdef bint inductive = self.inductive
-        cdef double th = s.theta, w = s.theta_dot, x = s.x, v = s.x_dot, i = s.current, t = s.t
-        cdef double a1, b1, a2, b2, a3, b3, a4, b4
-        cdef double th2, w2, v2, i2, th3, w3, v3, i3, th4, w4, v4, i4, n1 = 0.0, n2, n3, n4, k, v_new, i_new
-        cdef double th_new, w_new, x_new
+            self._factors(h, f)
+        cdef double y[5]
+        y[0], y[1], y[2], y[3], y[4] = s.theta, s.theta_dot, s.x, s.x_dot, s.current
+        cdef double t = s.t
         cdef long long left = -1
         while n:
             n -= 1
-            if not inductive:
-                i = self._quasi(voltage, v)
-            self._slopes(th, w, v, i, disturbance, &a1, &b1)
-
-            th2, w2, v2 = th + hh2 * w, w + hh2 * a1, v + hh2 * b1
-            if inductive:
-                n1 = (voltage - ke * v) / L
-                i2 = self._clamp(e2 * i + hh * n1)
-            else:
-                i2 = self._quasi(voltage, v2)
-            self._slopes(th2, w2, v2, i2, disturbance, &a2, &b2)
-
-            th3, w3, v3 = th + hh2 * w2, w + hh2 * a2, v + hh2 * b2
-            if inductive:
-                n2 = (voltage - ke * v2) / L
-                i3 = self._clamp(e2 * i + hh * n2)
-            else:
-                i3 = self._quasi(voltage, v3)
-            self._slopes(th3, w3, v3, i3, disturbance, &a3, &b3)
-
-            th4, w4, v4 = th + h * w3, w + h * a3, v + h * b3
-            if inductive:
-                n3 = (voltage - ke * v3) / L
-                i4 = self._clamp(e2 * i2 + hh * (2.0 * n3 - n1))
-            else:
-                i4 = self._quasi(voltage, v4)
-            self._slopes(th4, w4, v4, i4, disturbance, &a4, &b4)
-
-            k = h / 6.0
-            v_new = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-            if inductive:
-                n4 = (voltage - ke * v4) / L
-                i_new = self._clamp(ez * i + h * (c1 * n1 + c23 * (n2 + n3) + c4 * n4))
-            else:
-                i_new = self._quasi(voltage, v_new)
-            th_new = th + k * (w + 2.0 * w2 + 2.0 * w3 + w4)
-            w_new = w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-            x_new = x + k * (v + 2.0 * v2 + 2.0 * v3 + v4)
-            th, w, x, v, i = th_new, w_new, x_new, v_new, i_new
+            self._rk4(y, h, f, voltage, disturbance, 1, 1, False)
             t += h
-            if not -x_stop < x < x_stop:
+            if not -self.x_stop < y[2] < self.x_stop:
                 left = n
                 break
-        s.theta, s.theta_dot, s.x, s.x_dot, s.current, s.t = th, w, x, v, i, t
+        s.theta, s.theta_dot, s.x, s.x_dot, s.current, s.t = y[0], y[1], y[2], y[3], y[4], t
         s.stuck = s.pivot_stuck = False
         if not self.limited:
             s.current_limited = False
-        elif inductive:
-            s.current_limited = fabs(i) >= self.lim
+        elif self.inductive:
+            s.current_limited = fabs(y[4]) >= self.lim
         else:
-            s.current_limited = fabs((voltage - ke * v) / self.R) >= self.lim
+            s.current_limited = fabs((voltage - self.ke * y[3]) / self.R) >= self.lim
         return left
 
 
@@ -185,82 +202,16 @@ cdef class Step(_Drive):
     """``step(y, h, voltage, disturbance, modes) -> y_new``: :meth:`firmware_sim.plant.Plant._step_py`, one ETDRK4
     step of h [s] of the state y = (theta, theta_dot, x, x_dot, i) in fixed stick/slip ``modes`` (cart, pivot:
     0 held, else the direction of motion), with the accelerations of ``compile_accelerations``. The constants as
-    :class:`_Drive`, then the cart's coulomb force [N] and the pivot's coulomb torque [N m]."""
-
-    cdef double coulomb, pc
-    cdef bint quasi_static
-
-    def __init__(self, double a11, double ml, double jp, double mgl, double b, double pd, double kf, double ke,
-                 double R, double L, double lim, double coulomb, double pc, dict cache):
-        _Drive.__init__(self, a11, ml, jp, mgl, b, pd, kf, ke, R, L, lim, cache)
-        self.coulomb, self.pc = coulomb, pc
-        self.quasi_static = L == 0
-
-    cdef inline void _mech(self, double th, double w, double v, double i, double voltage, double disturbance,
-                           int cart, int pivot, double* a, double* b):
-        """The accelerations (theta_dd, x_dd) in the modes (cart, pivot), as ``compile_accelerations``' accel."""
-        if self.quasi_static:
-            i = self._clamp((voltage - self.ke * v) / self.R)
-        cdef double sn = sin(th)
-        cdef double r1 = self.kf * i + disturbance - self.b * v + self.ml * w * w * sn
-        cdef double r2 = self.mgl * sn - self.pd * w
-        cdef double a12 = self.ml * cos(th)
-        cdef double det
-        r1 -= self.coulomb * cart
-        r2 -= self.pc * pivot
-        if cart and pivot:
-            det = self.a11 * self.jp - a12 * a12
-            a[0], b[0] = (self.a11 * r2 - a12 * r1) / det, (self.jp * r1 - a12 * r2) / det
-        elif cart:
-            a[0], b[0] = 0.0, r1 / self.a11
-        elif pivot:
-            a[0], b[0] = r2 / self.jp, 0.0
-        else:
-            a[0], b[0] = 0.0, 0.0
+    :class:`_Drive`."""
 
     def __call__(self, tuple y, double h, double voltage, double disturbance, tuple modes):
-        cdef int cart = modes[0], pivot = modes[1]
-        cdef double th = y[0], w = y[1], x = y[2], v = y[3], i = y[4]
-        cdef double a1, b1, a2, b2, a3, b3, a4, b4, th2, w2, v2, i2, th3, w3, v3, i3, th4, w4, v4, i4
-        cdef double e2 = 0.0, p1h = 0.0, ez = 0.0, c1 = 0.0, c23 = 0.0, c4 = 0.0, hh = 0.0
-        cdef double n1 = 0.0, n2 = 0.0, n3 = 0.0, n4, k, v_new, i_new
-        cdef double ke = self.ke, L = self.L
-        cdef bint inductive = self.inductive
-        self._mech(th, w, v, i, voltage, disturbance, cart, pivot, &a1, &b1)
-        cdef double hh2 = 0.5 * h
-        th2, w2, v2 = th + hh2 * w, w + hh2 * a1, v + hh2 * b1
-        if inductive:
-            e2, p1h, ez, c1, c23, c4 = self._factors(h)
-            hh = hh2 * p1h
-            n1 = (voltage - ke * v) / L
-            i2 = self._clamp(e2 * i + hh * n1)
-        else:
-            i2 = i
-        self._mech(th2, w2, v2, i2, voltage, disturbance, cart, pivot, &a2, &b2)
-        th3, w3, v3 = th + hh2 * w2, w + hh2 * a2, v + hh2 * b2
-        if inductive:
-            n2 = (voltage - ke * v2) / L
-            i3 = self._clamp(e2 * i + hh * n2)
-        else:
-            i3 = i
-        self._mech(th3, w3, v3, i3, voltage, disturbance, cart, pivot, &a3, &b3)
-        th4, w4, v4 = th + h * w3, w + h * a3, v + h * b3
-        if inductive:
-            n3 = (voltage - ke * v3) / L
-            i4 = self._clamp(e2 * i2 + hh * (2.0 * n3 - n1))
-        else:
-            i4 = i
-        self._mech(th4, w4, v4, i4, voltage, disturbance, cart, pivot, &a4, &b4)
-        k = h / 6.0
-        v_new = v + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-        if inductive:
-            n4 = (voltage - ke * v4) / L
-            i_new = ez * i + h * (c1 * n1 + c23 * (n2 + n3) + c4 * n4)
-        else:
-            i_new = (voltage - ke * v_new) / self.R
-        i_new = self._clamp(i_new)
-        return (th + k * (w + 2.0 * w2 + 2.0 * w3 + w4), w + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
-                x + k * (v + 2.0 * v2 + 2.0 * v3 + v4), v_new, i_new)
+        cdef double state[5]
+        cdef double f[6]
+        state[0], state[1], state[2], state[3], state[4] = y
+        if self.inductive:
+            self._factors(h, f)
+        self._rk4(state, h, f, voltage, disturbance, modes[0], modes[1], True)
+        return (state[0], state[1], state[2], state[3], state[4])
 
 
 cdef tuple _phi(double z, bint all_three):
