@@ -9,7 +9,7 @@ Copies ``hil/`` and ``firmware_sim/`` of this checkout to OUT and compiles the m
 annotations left as annotations (``annotation_typing=False``), so every function keeps Python's semantics
 (``tests/test_compiled_copy.py`` runs a lock-step loop both ways and compares the telemetry to the last digit).
 The instructions a simulated ms executes hardly change, but the interpreter's dispatch between them goes:
-about 1.8x the loop's speed on this VM (README, Measured figures).
+about 1.5x the loop's speed on this VM (README, Measured figures).
 
 It is a copy, not the checkout: in an in-place install a compiled module beside its ``.py`` would be imported
 instead of it, so an edit of the source would silently not run until the next build. Here the copy is made
