@@ -199,10 +199,15 @@ def compile_free_steps(c: Coefficients, fr: Friction, drive: Drive, i_limit: flo
     exec(compile(src, "<free step>", "exec"), scope)
     step, run = scope["make"](phis, cache)  # type: ignore[operator]
     if accel.kernels is not None:  # the same run compiled: the same operations in the same order
-        kf, ke = float(motor_force(drive, 1.0)), float(back_emf(drive, 1.0))
-        run = accel.kernels.FreeRun(*(float(v) for v in c), float(fr.pivot_damping), kf, ke, float(drive.R),
-                                    float(drive.L), float(i_limit), float(x_stop), float(max_step), cache)
+        run = accel.kernels.FreeRun(*kernel_constants(c, fr, drive, i_limit), float(x_stop), float(max_step), cache)
     return step, run
+
+
+def kernel_constants(c: Coefficients, fr: Friction, drive: Drive, i_limit: float) -> tuple[float, ...]:
+    """What the compiled plant kernels (``firmware_sim._accel``) take first, as floats: the coefficients, pivot
+    damping, force per ampere, back-EMF per speed, R, L and the current limit."""
+    return (*(float(v) for v in c), float(fr.pivot_damping), float(motor_force(drive, 1.0)),
+            float(back_emf(drive, 1.0)), float(drive.R), float(drive.L), float(i_limit))
 
 
 def free_step_source(c: Coefficients, fr: Friction, drive: Drive, i_limit: float, *, x_stop: float = math.inf,
@@ -389,10 +394,8 @@ class Plant:
                                                              self.x_stop, max_step, self._phi_cache)
         self._step: Callable[[Full, float, float, float, tuple[int, int]], Full] = self._step_py
         if accel.kernels is not None:
-            self._step = accel.kernels.Step(*(float(v) for v in self.coef), float(self.fr.pivot_damping),
-                                            float(self.kf), float(self.ke), float(self.drive.R), float(self.drive.L),
-                                            float(self.i_limit), float(self.fr.coulomb),
-                                            float(self.fr.pivot_coulomb), self._phi_cache)
+            self._step = accel.kernels.Step(*kernel_constants(self.coef, self.fr, self.drive, self.i_limit),
+                                            float(self.fr.coulomb), float(self.fr.pivot_coulomb), self._phi_cache)
 
     # -- stick/slip modes ---------------------------------------------------------------------------
     def _modes(self, y: Full, voltage: float, disturbance: float) -> tuple[int, int]:

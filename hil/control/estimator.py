@@ -122,11 +122,21 @@ class StateEstimator:
         S = self._S_inv
         self.nis = S[0][0] * y0 * y0 + 2.0 * S[0][1] * y0 * y1 + S[1][1] * y1 * y1
         self.updates += 1
+        self._publish(xs)
+
+    def _float_predict(self, u: float) -> None:
+        """The steady-state time update in floats."""
+        xs = self._xs
+        self._xs = xs = self._steady_predict(xs if xs is not None else self._floats(), u)
+        self._publish(xs)
+
+    def _publish(self, xs: tuple[float, ...]) -> None:
+        """The float state ``xs`` as :attr:`state` (and :attr:`disturbance` with an observer)."""
         if self._n == 5:
             self.state = (xs[0], xs[1], xs[2], xs[3])
             self.disturbance = xs[4]
         else:
-            self.state = tuple(xs) if type(xs) is not tuple else xs
+            self.state = tuple(xs) if type(xs) is not tuple else xs  # type: ignore[assignment]
 
     def update(self, theta: float, x: float) -> None:
         """Measurement update with theta [rad], x [m]."""
@@ -182,24 +192,14 @@ class StateEstimator:
     def predict(self, u: float) -> None:
         """Time update with the applied input u (in the design's input unit)."""
         if self._float_steady and self.initialised:  # steady, in floats: every cycle once converged
-            xs = self._xs
-            xs = self._xs = self._steady_predict(xs if xs is not None else self._floats(), u)
-            if self._n == 5:
-                self.state = (xs[0], xs[1], xs[2], xs[3])
-                self.disturbance = xs[4]
-            else:
-                self.state = xs
+            self._float_predict(u)
             return
         if not self.initialised:
             return
         if self._full_left == 0 and self.steady_allowed:
             self._hand_over()
         if self._full_left < 0 and self.float_path and self.steady_allowed:  # steady, in floats
-            xs = self._xs
-            xs = self._xs = self._steady_predict(xs if xs is not None else self._floats(), u)
-            self.state = (xs[0], xs[1], xs[2], xs[3])
-            if self._n == 5:
-                self.disturbance = xs[4]
+            self._float_predict(u)
             return
         self._to_kf()
         self._u[0, 0] = u
