@@ -10,6 +10,7 @@ corrupted, or a restarted node), or the codec's drop reasons (``unknown_id``, ``
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import Counter
 from collections.abc import Callable
@@ -29,7 +30,7 @@ from hil.protocol import (
     RollingCounter,
     next_counter,
 )
-from hil.transport import FrameIO, describe_error_frame
+from hil.transport import FrameIO, describe_error_frame, recv_all
 
 _new = object.__new__
 
@@ -86,7 +87,7 @@ class RigInterface:
         self._command_id, self._encode_command = codec.values_encoder(MotorCommand)
         self._command_bits = codec.signal_bits("MotorCommand", "Counter")
         # every frame received by now in one call (FrameIO.drain; recv until None for an io without it)
-        self._drain = getattr(io, "drain", None) or self._recv_all
+        self._drain = getattr(io, "drain", None) or functools.partial(recv_all, io.recv)
 
     def read(self, now: float) -> Reading:
         """Drain the bus at ``now``; the newest accepted encoder sample and the latest status.
@@ -168,12 +169,6 @@ class RigInterface:
         self.tx_failures_in_row = 0 if ok else self.tx_failures_in_row + 1
         self.tx["MotorCommand" if ok else "MotorCommand_failed"] += 1
         return ok
-
-    def _recv_all(self) -> list:
-        out = []
-        while (frame := self.io.recv(0.0)) is not None:
-            out.append(frame)
-        return out
 
     def send_heartbeat(self, rec: Heartbeat) -> None:
         """Send the controller's heartbeat."""

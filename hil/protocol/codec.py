@@ -221,9 +221,9 @@ class _MessageCodec:
 
         Generated from the layout: every start bit, mask, scale, offset and limit is a literal; the range
         checks of all signals are one chained comparison (a value that cannot be compared, or any out of
-        range, goes to ``refuse``, which names the first bad signal); the CRC is one nested table walk over
-        the payload's bytes; the record is built by setting its slots. Nothing in it is written by hand
-        per message.
+        range, goes to ``refuse``, which names the first bad signal); the CRC is the zero payload's xor one
+        chunk-table look-up per 16 payload bits (:meth:`_crc_expr`); the record is built by setting its
+        slots. Nothing in it is written by hand per message.
         """
         values = [f"v{n}" for n in range(len(self.layout))]
         checks, parts = [], []

@@ -75,10 +75,10 @@ def _fields(section: str) -> set[str]:
     """The keys of parameter section ``section`` (empty for no such section)."""
     import dataclasses
 
-    from hil import params as params_mod
+    from hil.params import SECTIONS
 
-    sec = getattr(params_mod.load("default"), section, None)
-    return {f.name for f in dataclasses.fields(sec)} if dataclasses.is_dataclass(sec) else set()
+    sec = SECTIONS.get(section)
+    return {f.name for f in dataclasses.fields(sec)} if sec is not None else set()
 
 
 def start_and_truth(spec: RunSpec) -> tuple[Any, Any]:

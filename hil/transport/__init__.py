@@ -13,7 +13,7 @@ import can
 
 from hil.timing.clock import wall_offset
 from hil.transport.bus import BusOptions, open_bus, parse_bus_kwargs
-from hil.transport.frame_io import FrameIO, describe_error_frame, id_filters
+from hil.transport.frame_io import FrameIO, describe_error_frame, id_filters, recv_all
 
 
 def open_frame_io(options: BusOptions, now: Callable[[], float], *, accept: Iterable[int] | None = None,
@@ -39,4 +39,4 @@ def open_frame_io(options: BusOptions, now: Callable[[], float], *, accept: Iter
 
 
 __all__ = ["BusOptions", "FrameIO", "describe_error_frame", "id_filters", "open_bus", "open_frame_io",
-           "parse_bus_kwargs"]
+           "parse_bus_kwargs", "recv_all"]

@@ -82,6 +82,15 @@ _new_message = object.__new__
 _data_frame = _WireMessage.data_frame
 
 
+def recv_all(recv: Callable[[float], can.Message | None]) -> list[can.Message]:
+    """``recv(0.0)`` until it returns None: every frame received by now, oldest first (a drain for a receiver
+    without one)."""
+    out = []
+    while (msg := recv(0.0)) is not None:
+        out.append(msg)
+    return out
+
+
 class FrameIO:
     """Frames in and out of one python-can bus, with counters; never raises from send/recv.
 
@@ -183,10 +192,7 @@ class FrameIO:
         queue at once), else :meth:`recv` until it returns None."""
         take_all = getattr(self.bus, "drain", None)
         if take_all is None:
-            out = []
-            while (msg := self.recv(0.0)) is not None:
-                out.append(msg)
-            return out
+            return recv_all(self.recv)
         try:
             frames = take_all()
         except (can.CanError, OSError, ValueError) as err:
