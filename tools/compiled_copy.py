@@ -6,20 +6,25 @@
 
 Copies ``hil/`` and ``firmware_sim/`` of this checkout to OUT and compiles the modules the loop runs through
 (:data:`LOOP_MODULES`, or the ``--module`` ones) in place there, unchanged: Cython in its Python mode with
-annotations left as annotations (``annotation_typing=False``), so every function keeps Python's semantics
-(``tests/test_compiled_copy.py`` runs a lock-step loop both ways and compares the telemetry to the last digit).
-The instructions a simulated ms executes hardly change, but the interpreter's dispatch between them goes:
-about 1.5x the loop's speed on this VM (README, Measured figures).
+annotations left as annotations (``annotation_typing=False``), so every function keeps Python's semantics.
+Their plain classes become extension types (:func:`extension_types`; ``--plain`` leaves them Python
+classes): an augmenting ``.pxd`` written beside the module for the build gives each an object slot per
+attribute its code sets on ``self``, so the methods reach their own state in the instance's struct, not
+through ``getattr`` and the instance dict, which in compiled code costs about a third of the loop's time
+(the interpreter specialises attribute access; Cython's generic call does not). ``tests/test_compiled_copy.py``
+runs lock-step loops both ways and compares their telemetry to the last digit. About 1.8x the package's
+speed on this VM (README, Measured figures).
 
 It is a copy, not the checkout: in an in-place install a compiled module beside its ``.py`` would be imported
 instead of it, so an edit of the source would silently not run until the next build. Here the copy is made
 anew from the sources each time, and the checkout stays pure Python (with its compiled kernels,
-``firmware_sim/_accel.pyx``). Needs Cython and a C compiler; a full copy takes about 2.5 minutes on 2 cores.
+``firmware_sim/_accel.pyx``). Needs Cython and a C compiler; a full copy takes about a minute on 2 cores.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import shutil
@@ -53,8 +58,104 @@ def copy_sources(out: Path) -> None:
         shutil.copy2(kernel, out / "firmware_sim" / kernel.name)
 
 
-def compile_modules(out: Path, modules: list[str], jobs: int) -> None:
-    """Compile ``modules`` (paths relative to ``out``) in place: Cython's C, then the extension beside each."""
+def created_bare(sources: list[str]) -> frozenset[str]:
+    """Names of classes the sources make with ``object.__new__`` (or a name bound to it): they stay Python
+    classes (``object.__new__`` refuses an extension type)."""
+    names: set[str] = set()
+    for text in sources:
+        tree = ast.parse(text)
+        bare = {t.id for n in ast.walk(tree) if isinstance(n, ast.Assign) and ast.unparse(n.value) == "object.__new__"
+                for t in n.targets if isinstance(t, ast.Name)}
+        for n in ast.walk(tree):
+            if isinstance(n, ast.Call) and n.args and isinstance(n.args[0], ast.Name) and (
+                    ast.unparse(n.func) == "object.__new__" or (isinstance(n.func, ast.Name) and n.func.id in bare)):
+                names.add(n.args[0].id)
+    return frozenset(names)
+
+
+def _self_stores(cls: ast.ClassDef) -> tuple[set[str], set[str]]:
+    """(attributes the class's code assigns on ``self``, attributes it deletes from ``self``)."""
+    stored, deleted = set(), set()
+    for n in ast.walk(cls):
+        if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name) and n.value.id == "self":
+            if isinstance(n.ctx, ast.Store):
+                stored.add(n.attr)
+            elif isinstance(n.ctx, ast.Del):
+                deleted.add(n.attr)
+    return stored, deleted
+
+
+def _body_names(cls: ast.ClassDef) -> set[str]:
+    """Names the class body itself binds (methods, properties, class attributes)."""
+    names = set()
+    for n in cls.body:
+        if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(n.name)
+        elif isinstance(n, (ast.Assign, ast.AugAssign)):
+            for t in (n.targets if isinstance(n, ast.Assign) else [n.target]):
+                names.update(x.id for x in ast.walk(t) if isinstance(x, ast.Name))
+    return names
+
+
+def extension_types(source: str, keep: frozenset[str] = frozenset()) -> str:
+    """The augmenting ``.pxd`` of a module (Cython's way of typing a ``.py`` without touching it).
+
+    Every plain class (no decorator, no base but a plain class of the same module, no ``__slots__``, no class
+    attribute with an annotation and a value, not in ``keep``) becomes an extension type whose instance
+    attributes (those its code assigns on ``self``) are object slots: its methods read and write them in
+    the instance's struct instead of its dict. Python's semantics stay: a slot holds any object, the
+    instances keep a ``__dict__`` (for attributes set from outside) and take weak references; attributes
+    the module tests with ``hasattr``/``getattr`` or deletes, and names the class body binds itself, stay
+    in the dict. "" when no class qualifies.
+    """
+    tree = ast.parse(source)
+    probed = {n.args[1].value for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)
+              and n.func.id in ("hasattr", "getattr", "setattr", "delattr") and len(n.args) > 1
+              and isinstance(n.args[1], ast.Constant) and isinstance(n.args[1].value, str)}
+    typed: dict[str, set[str]] = {}  # class -> every slot, its bases' too
+    out = []
+    for cls in tree.body:
+        if not isinstance(cls, ast.ClassDef) or cls.decorator_list or cls.keywords or cls.name in keep:
+            continue
+        if len(cls.bases) > 1 or any(not isinstance(b, ast.Name) or b.id not in typed for b in cls.bases):
+            continue
+        if any(isinstance(n, ast.AnnAssign) and n.value is not None for n in cls.body) or \
+                "__slots__" in _body_names(cls):
+            continue
+        base = cls.bases[0].id if cls.bases else None
+        inherited = typed[base] if base else set()
+        stored, deleted = _self_stores(cls)
+        stored |= {n.target.id for n in cls.body if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)}
+        slots = sorted(stored - deleted - probed - _body_names(cls) - inherited - {"__dict__", "__weakref__"})
+        typed[cls.name] = inherited | set(slots)
+        lines = [f"cdef class {cls.name}({base}):" if base else f"cdef class {cls.name}:"]
+        if not base:
+            lines += ["    cdef dict __dict__", "    cdef object __weakref__"]
+        lines += [f"    cdef public object {name}" for name in slots]
+        if len(lines) == 1:
+            lines.append("    pass")
+        out.append("\n".join(lines))
+    return "\n\n".join(out) + "\n" if out else ""
+
+
+def write_extension_types(out: Path, modules: list[str]) -> dict[str, list[str]]:
+    """An augmenting ``.pxd`` beside each of ``modules`` in ``out`` (:func:`extension_types`); the classes
+    made extension types, per module."""
+    sources = {m: (out / m).read_text(encoding="utf-8") for m in modules}
+    keep = created_bare(list(sources.values()))
+    made = {}
+    for m, text in sources.items():
+        pxd = extension_types(text, keep)
+        if pxd:
+            (out / m).with_suffix(".pxd").write_text(pxd, encoding="utf-8")
+            made[m] = [line.split()[2].split("(")[0].rstrip(":") for line in pxd.splitlines()
+                       if line.startswith("cdef class")]
+    return made
+
+
+def compile_modules(out: Path, modules: list[str], jobs: int, *, types: bool = True) -> dict[str, list[str]]:
+    """Compile ``modules`` (paths relative to ``out``) in place: Cython's C, then the extension beside each;
+    with ``types``, their plain classes as extension types (:func:`extension_types`), which are returned."""
     from Cython.Build import cythonize
     from setuptools import Extension
     from setuptools.dist import Distribution
@@ -64,6 +165,7 @@ def compile_modules(out: Path, modules: list[str], jobs: int) -> None:
         exts.append(Extension("firmware_sim._accel", ["firmware_sim/_accel.pyx"],
                               extra_compile_args=["-O2", "-ffp-contract=off"]))
         shutil.copy2(REPO / "firmware_sim" / "_accel.pyx", out / "firmware_sim" / "_accel.pyx")
+    made = write_extension_types(out, modules) if types else {}
     cwd = os.getcwd()
     os.chdir(out)
     try:
@@ -82,6 +184,9 @@ def compile_modules(out: Path, modules: list[str], jobs: int) -> None:
         for src in ext.sources:
             if src.endswith(".c"):
                 (out / src).unlink(missing_ok=True)
+    for m in made:
+        (out / m).with_suffix(".pxd").unlink(missing_ok=True)
+    return made
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the folder the compiled copy goes to (its hil/ and firmware_sim/ are replaced)")
     ap.add_argument("--module", action="append", dest="modules", metavar="PATH",
                     help="a module to compile, as a path inside the repo (repeatable; default: the loop's modules)")
+    ap.add_argument("--plain", action="store_true",
+                    help="compile the classes as Python classes (default: plain classes as extension types)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel compilations (default: cores)")
     args = ap.parse_args(argv)
     modules = args.modules or list(LOOP_MODULES)
@@ -106,8 +213,9 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     copy_sources(out)
-    compile_modules(out, modules, max(1, args.jobs))
-    print(json.dumps({"out": str(out), "compiled": modules, "seconds": round(time.perf_counter() - t0, 1),
+    made = compile_modules(out, modules, max(1, args.jobs), types=not args.plain)
+    print(json.dumps({"out": str(out), "compiled": modules, "extension_types": made,
+                      "seconds": round(time.perf_counter() - t0, 1),
                       "use": f"PYTHONPATH={out} hil sweep SPEC.toml -o ROWS.csv"}, indent=2))
     return 0
 
