@@ -240,12 +240,52 @@ cdef tuple _phi(double z, bint all_three):
 
 
 cdef unsigned int _CRC15_POLY = 0x4599
+# a byte at a time: the CRC-15 register after 8 more bits, and the stuffing of 8 more bits from each of the 9
+# states (0: no bit yet; 1 + 4 * last + run - 1: a run of ``run`` (1-4) bits of value ``last``)
+cdef unsigned short _CRC15_BYTE[256]
+cdef unsigned char _STUFF_NEXT[9][256]
+cdef unsigned char _STUFF_COUNT[9][256]
+
+
+cdef inline unsigned int _stuff_bits(unsigned int value, int nbits, unsigned int state, unsigned int* stuff) noexcept:
+    """The stuffing state after the ``nbits`` low bits of ``value`` (most significant first) from ``state``,
+    counting the stuff bits they need into ``stuff``. A run of 5 equal bits takes a stuff bit of the other
+    value, which starts a run of its own."""
+    cdef unsigned int bit, last = (state - 1) >> 2 if state else 0, run = ((state - 1) & 3) + 1 if state else 0
+    cdef int j
+    for j in range(nbits - 1, -1, -1):
+        bit = (value >> j) & 1
+        if run and bit == last:
+            run += 1
+        else:
+            last, run = bit, 1
+        if run == 5:
+            stuff[0] += 1
+            last, run = 1 - bit, 1
+    return 1 + 4 * last + run - 1
+
+
+cdef void _init_tables() noexcept:
+    cdef unsigned int i, k, crc, st, stuff
+    for i in range(256):
+        crc = i << 7
+        for k in range(8):
+            crc = ((crc << 1) ^ _CRC15_POLY) if crc & 0x4000 else crc << 1
+        _CRC15_BYTE[i] = crc & 0x7FFF
+        for st in range(9):
+            stuff = 0
+            _STUFF_NEXT[st][i] = _stuff_bits(i, 8, st, &stuff)
+            _STUFF_COUNT[st][i] = stuff
+
+
+_init_tables()
 
 
 def data_frame_bits(arbitration_id, data):
     """Bits an 11-bit classic data frame with payload ``data`` (bytes-like, <= 8 bytes) occupies the bus:
     start of frame through interframe space, its real stuff bits included (longer payloads go to
-    :func:`firmware_sim.bus_timing.frame_bits`)."""
+    :func:`firmware_sim.bus_timing.frame_bits`). The header and the CRC a bit at a time, the data a byte at a
+    time through tables."""
     cdef bytes payload = data if type(data) is bytes else bytes(data)
     cdef Py_ssize_t n = len(payload)
     if n > 8:
@@ -253,30 +293,17 @@ def data_frame_bits(arbitration_id, data):
         return frame_bits(arbitration_id, payload)
     cdef const unsigned char* p = payload
     # SOF, ID, RTR, IDE, r0 (all dominant but the ID), DLC: 19 bits, most significant first
-    cdef unsigned long long head = (<unsigned long long>(arbitration_id & 0x7FF) << 7) | <unsigned long long>n
-    cdef unsigned int crc = 0, bit, last = 0, run = 0, stuff = 0
-    cdef int j, b
+    cdef unsigned int head = (<unsigned int>(arbitration_id & 0x7FF) << 7) | <unsigned int>n
+    cdef unsigned int crc = 0, bit, stuff = 0, state
+    cdef int j
     cdef Py_ssize_t m
-    # the stuffed part: header, data, then the CRC (computed over header and data first)
     for j in range(18, -1, -1):
         bit = (head >> j) & 1
         crc = ((crc << 1) & 0x7FFF) ^ (_CRC15_POLY if bit ^ ((crc >> 14) & 1) else 0)
+    state = _stuff_bits(head, 19, 0, &stuff)
     for m in range(n):
-        for j in range(7, -1, -1):
-            bit = (p[m] >> j) & 1
-            crc = ((crc << 1) & 0x7FFF) ^ (_CRC15_POLY if bit ^ ((crc >> 14) & 1) else 0)
-    for b in range(19 + 8 * n + 15):
-        if b < 19:
-            bit = (head >> (18 - b)) & 1
-        elif b < 19 + 8 * n:
-            bit = (p[(b - 19) >> 3] >> (7 - ((b - 19) & 7))) & 1
-        else:
-            bit = (crc >> (14 - (b - 19 - 8 * n))) & 1
-        if run and bit == last:
-            run += 1
-        else:
-            last, run = bit, 1
-        if run == 5:  # a stuff bit of the other value, which starts a run of its own
-            stuff += 1
-            last, run = 1 - bit, 1
+        crc = ((crc << 8) & 0x7FFF) ^ _CRC15_BYTE[((crc >> 7) ^ p[m]) & 0xFF]
+        stuff += _STUFF_COUNT[state][p[m]]
+        state = _STUFF_NEXT[state][p[m]]
+    _stuff_bits(crc, 15, state, &stuff)
     return 19 + 8 * n + 15 + stuff + 13
