@@ -14,6 +14,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "tools"))
 import compiled_copy  # noqa: E402
 
+from hil import generated  # noqa: E402
+
 # each run: a balance with a disturbance, and a swing-up from hanging on a rig with dry friction
 RUN = """
 import importlib, json, sys
@@ -78,12 +80,17 @@ def test_the_loop_classes_of_the_copy_are_extension_types_with_slots(copy: tuple
              "from hil.control.controller import Controller\n"
              "s = BusSchedule(500000.0)\n"
              "s.note = 1\n"  # an attribute the class never sets still goes to the instance dict
+             "from hil import generated\n"
+             "from hil.protocol import MotorCommand, default_codec\n"
+             "_, encode = default_codec().values_encoder(MotorCommand)\n"
              "print(type(BusSchedule.__dict__['next_t']).__name__, type(Controller.__dict__['mode']).__name__,"
-             " s.note, BusSchedule.__flags__ & (1 << 9) == 0)")
+             " s.note, BusSchedule.__flags__ & (1 << 9) == 0, len(generated.BUILT) > 0, type(encode).__name__)")
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, cwd=tmp_path,
                           env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(out)})
     assert done.returncode == 0, done.stderr[-2000:]
-    assert done.stdout.split() == ["getset_descriptor", "getset_descriptor", "1", "True"]  # not a heap type
+    # the slots are descriptors of a type that is not a heap type; the codec's generated encoder runs compiled
+    assert done.stdout.split() == ["getset_descriptor", "getset_descriptor", "1", "True", "True",
+                                   "cython_function_or_method"]
 
 
 SOURCE = """
@@ -175,3 +182,26 @@ def test_a_module_outside_the_checkout_is_refused(tmp_path: Path):
     done = subprocess.run([sys.executable, str(REPO / "tools" / "compiled_copy.py"), str(tmp_path / "x"),
                            "--module", "hil/no_such_module.py"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "not a module of this checkout: hil/no_such_module.py" in done.stderr
+
+
+def test_a_generated_source_runs_the_same_through_its_compiled_twin_and_only_the_same_text_does():
+    src = "def f(x):\n    return k * x + g(x)\n\n\ndef g(y):\n    return y - k\n"
+    text, n = compiled_copy.generated_module([{"source": src, "names": ["k"]}, {"source": src, "names": ["k"]},
+                                              {"source": "x = 1\n", "names": []}])
+    assert n == 1  # one distinct source of definitions; an assignment is not moved into a function
+    scope: dict = {}
+    exec(compile(text, "<built>", "exec"), scope)
+    twin = scope["BUILT"][src]({"k": 3.0})
+    plain = generated.define(src, "<test>", {"k": 3.0})
+    assert sorted(twin) == ["f", "g"]
+    assert [twin["f"](v) for v in (0.5, -2.0, 1e9)] == [plain["f"](v) for v in (0.5, -2.0, 1e9)]
+    assert "x = 1" not in text
+
+
+def test_define_runs_the_source_and_records_it_when_asked(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    record = tmp_path / "generated.jsonl"
+    monkeypatch.setenv(generated.RECORD_ENV, str(record))
+    ns = generated.define("def h(v):\n    return v + c\n", "<test>", {"c": 2})
+    assert ns["h"](1) == 3
+    assert [json.loads(line) for line in record.read_text().splitlines()] == \
+        [{"source": "def h(v):\n    return v + c\n", "names": ["c"]}]

@@ -4,8 +4,8 @@
 - no import cycle among the project's modules (a module imports its parent packages too, as Python runs
   their ``__init__``);
 - ``hil.control`` imports neither python-can nor cantools, directly or through another module of ours;
-- ``firmware_sim`` imports nothing of ``hil`` beyond protocol, transport, timing, params, errors and
-  ``cli.args``, directly or through another module of ours;
+- ``firmware_sim`` imports nothing of ``hil`` beyond protocol, transport, timing, params, errors,
+  generated and ``cli.args``, directly or through another module of ours;
 - ``hil.ident`` (identification) sits beside ``hil.app``: it may use the rig's physics (``firmware_sim``)
   and the node, never ``hil.app``, ``hil.cli``, ``hil.suites`` or the controller (``hil.control`` beyond
   its angle helpers and loaned records); nothing below it imports it.
@@ -22,7 +22,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("hil", "firmware_sim")
-FIRMWARE_MAY_USE = ("hil.protocol", "hil.transport", "hil.timing", "hil.params", "hil.errors", "hil.cli.args")
+FIRMWARE_MAY_USE = ("hil.protocol", "hil.transport", "hil.timing", "hil.params", "hil.errors", "hil.generated",
+                    "hil.cli.args")
 
 
 def module_name(path: Path, root: Path = ROOT) -> str:

@@ -28,6 +28,7 @@ import ast
 import json
 import os
 import shutil
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -44,7 +45,20 @@ LOOP_MODULES = (
     "hil/control/controller.py", "hil/control/estimator.py", "hil/control/monitor.py", "hil/control/angles.py",
     "hil/app/sim.py", "hil/timing/runner.py", "hil/timing/clock.py",
 )
-_BUILT = ("*.so", "*.c", "__pycache__", "*.egg-info")
+_BUILT = ("*.so", "*.c", "__pycache__", "*.egg-info", "_generated_built.py")
+# the generated sources' compiled twins (hil.generated), learnt by running RECORD_RUN in the copy
+GENERATED_MODULE = "hil/_generated_built.py"
+RECORD_RUN = """
+from hil import params
+from hil.app.sim import SimConfig, run_sim
+from hil.control.design import make_design
+from hil.protocol import default_codec
+p = params.load("default")
+default_codec()
+for rate in (None, 200.0):  # the steady filters of the default design at its 1 kHz and at 200 Hz
+    d = make_design(p, rate=rate)
+    run_sim(p, d, SimConfig(duration=0.01, rate=1.0 / d.dt))
+"""
 
 
 def copy_sources(out: Path) -> None:
@@ -153,6 +167,45 @@ def write_extension_types(out: Path, modules: list[str]) -> dict[str, list[str]]
     return made
 
 
+def generated_module(records: list[dict]) -> tuple[str, int]:
+    """(the source of ``hil._generated_built``, how many generated sources it holds) from the records of
+    :func:`hil.generated.define` (JSON lines: ``source``, ``names``): each distinct source of definitions only
+    becomes a function of the namespace that binds the names it reads as its locals, runs the source's
+    definitions inside (closures over them) and returns them; ``BUILT`` maps the source text to it."""
+    sources: dict[str, list[str]] = {}
+    for rec in records:
+        sources.setdefault(rec["source"], rec["names"])
+    out = ['"""Generated sources compiled (tools/compiled_copy.py): hil.generated.define runs these for the same',
+           'text."""', ""]
+    table = []
+    for src, names in sources.items():
+        tree = ast.parse(src)
+        if not all(isinstance(n, ast.FunctionDef) for n in tree.body) or \
+                any(isinstance(n, (ast.Global, ast.Nonlocal)) for n in ast.walk(tree)):
+            continue  # only plain definitions can move into a function unchanged
+        defined = [n.name for n in tree.body]
+        k = len(table)
+        out += ["", f"def _built{k}(ns):", *(f"    {n} = ns[{n!r}]" for n in names if n not in defined),
+                *(f"    {line}" if line else "" for line in src.splitlines()),
+                "    return {" + ", ".join(f"{n!r}: {n}" for n in defined) + "}", ""]
+        table.append(f"    {src!r}: _built{k},")
+    out += ["", "BUILT = {", *table, "}", ""]
+    return "\n".join(out), len(table)
+
+
+def write_generated(out: Path) -> int:
+    """Run :data:`RECORD_RUN` in the (not yet compiled) copy, recording the generated sources, and write
+    :data:`GENERATED_MODULE` from them; how many it holds."""
+    record = out / "generated.jsonl"
+    record.unlink(missing_ok=True)
+    env = {**os.environ, "PYTHONPATH": str(out), "HIL_RECORD_GENERATED": str(record), "OPENBLAS_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "-c", RECORD_RUN], check=True, cwd=out, env=env, capture_output=True)
+    text, n = generated_module([json.loads(line) for line in record.read_text(encoding="utf-8").splitlines()])
+    record.unlink()
+    (out / GENERATED_MODULE).write_text(text, encoding="utf-8")
+    return n
+
+
 def compile_modules(out: Path, modules: list[str], jobs: int, *, types: bool = True) -> dict[str, list[str]]:
     """Compile ``modules`` (paths relative to ``out``) in place: Cython's C, then the extension beside each;
     with ``types``, their plain classes as extension types (:func:`extension_types`), which are returned."""
@@ -196,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--module", action="append", dest="modules", metavar="PATH",
                     help="a module to compile, as a path inside the repo (repeatable; default: the loop's modules)")
     ap.add_argument("--plain", action="store_true",
-                    help="compile the classes as Python classes (default: plain classes as extension types)")
+                    help="compile the modules alone: classes stay Python classes, generated code is exec'd"
+                         " (default: plain classes as extension types, the generated sources compiled)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel compilations (default: cores)")
     args = ap.parse_args(argv)
     modules = args.modules or list(LOOP_MODULES)
@@ -213,8 +267,10 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     copy_sources(out)
-    made = compile_modules(out, modules, max(1, args.jobs), types=not args.plain)
-    print(json.dumps({"out": str(out), "compiled": modules, "extension_types": made,
+    generated = write_generated(out) if not args.plain else 0
+    made = compile_modules(out, [*modules, GENERATED_MODULE] if generated else modules, max(1, args.jobs),
+                           types=not args.plain)
+    print(json.dumps({"out": str(out), "compiled": modules, "extension_types": made, "generated_sources": generated,
                       "seconds": round(time.perf_counter() - t0, 1),
                       "use": f"PYTHONPATH={out} hil sweep SPEC.toml -o ROWS.csv"}, indent=2))
     return 0

@@ -27,6 +27,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from hil.control.design import Design
+from hil.generated import define
 
 SteadyUpdate = Callable[[tuple[float, ...], float, float], tuple[tuple[float, ...], float, float]]
 SteadyPredict = Callable[[tuple[float, ...], float], tuple[float, ...]]
@@ -53,8 +54,7 @@ def compile_steady(F: np.ndarray, B: np.ndarray, H: np.ndarray, K: np.ndarray) -
            "    return (" + ", ".join(f"x{j} + ({_dot(K[j], ['y0', 'y1'])})" for j in range(n)) + ",), y0, y1"]
     pre = ["def predict(x, u):", f"    ({head}) = x",
            "    return (" + ", ".join(f"{_dot(F[j], xs)} + {float(B[j, 0])!r} * u" for j in range(n)) + ",)"]
-    scope: dict[str, object] = {}
-    exec(compile("\n".join(upd) + "\n" + "\n".join(pre) + "\n", "<steady filter>", "exec"), scope)
+    scope = define("\n".join(upd) + "\n" + "\n".join(pre) + "\n", "<steady filter>", {})
     return scope["update"], scope["predict"]  # type: ignore[return-value]
 
 

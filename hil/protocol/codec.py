@@ -19,6 +19,7 @@ import cantools
 import numpy as np
 
 from hil.errors import ProtocolError
+from hil.generated import define
 
 DBC_FILE = "pendulum.dbc"
 
@@ -301,7 +302,7 @@ class _MessageCodec:
         namespace.update({f"set{i}": getattr(self.record, name).__set__ for i, name in enumerate(names)})
         source = self.source()  # (fills crc_tables)
         namespace.update(self.crc_tables)
-        exec(compile(source, f"<codec {self.name}>", "exec"), namespace)
+        define(source, f"<codec {self.name}>", namespace)
         self.encode_values: Callable[..., bytes] = namespace["encode_values"]  # type: ignore[assignment]
         return namespace["encode"], namespace["decode"]  # type: ignore[return-value]
 
