@@ -187,8 +187,9 @@ def test_a_module_outside_the_checkout_is_refused(tmp_path: Path):
 def test_a_generated_source_runs_the_same_through_its_compiled_twin_and_only_the_same_text_does():
     src = "def f(x):\n    return k * x + g(x)\n\n\ndef g(y):\n    return y - k\n"
     text, n = compiled_copy.generated_module([{"source": src, "names": ["k"]}, {"source": src, "names": ["k"]},
-                                              {"source": "x = 1\n", "names": []}])
-    assert n == 1  # one distinct source of definitions; an assignment is not moved into a function
+                                              {"source": "x = 1\n", "names": []},
+                                              {"source": 'def s():\n    return """a\nb"""\n', "names": []}])
+    assert n == 1  # one distinct source of definitions; an assignment, or text over lines, is not moved
     scope: dict = {}
     exec(compile(text, "<built>", "exec"), scope)
     twin = scope["BUILT"][src]({"k": 3.0})

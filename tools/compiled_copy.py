@@ -180,12 +180,14 @@ def generated_module(records: list[dict]) -> tuple[str, int]:
     table = []
     for src, names in sources.items():
         tree = ast.parse(src)
-        if not all(isinstance(n, ast.FunctionDef) for n in tree.body) or \
-                any(isinstance(n, (ast.Global, ast.Nonlocal)) for n in ast.walk(tree)):
-            continue  # only plain definitions can move into a function unchanged
+        if not all(isinstance(n, ast.FunctionDef) for n in tree.body) or any(
+                isinstance(n, (ast.Global, ast.Nonlocal)) or (isinstance(n, ast.Constant) and isinstance(n.value, str)
+                                                              and "\n" in n.value) for n in ast.walk(tree)):
+            continue  # only plain definitions move into a function unchanged (indenting keeps no multi-line text)
         defined = [n.name for n in tree.body]
         k = len(table)
-        out += ["", f"def _built{k}(ns):", *(f"    {n} = ns[{n!r}]" for n in names if n not in defined),
+        reads = [n for n in names if n not in defined and n.isidentifier()]
+        out += ["", f"def _built{k}(ns):", *(f"    {n} = ns[{n!r}]" for n in reads),
                 *(f"    {line}" if line else "" for line in src.splitlines()),
                 "    return {" + ", ".join(f"{n!r}: {n}" for n in defined) + "}", ""]
         table.append(f"    {src!r}: _built{k},")
