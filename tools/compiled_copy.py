@@ -7,13 +7,14 @@
 Copies ``hil/`` and ``firmware_sim/`` of this checkout to OUT and compiles the modules the loop runs through
 (:data:`LOOP_MODULES`, or the ``--module`` ones) in place there, unchanged: Cython in its Python mode with
 annotations left as annotations (``annotation_typing=False``), so every function keeps Python's semantics.
-Their plain classes become extension types (:func:`extension_types`; ``--plain`` leaves them Python
-classes): an augmenting ``.pxd`` written beside the module for the build gives each an object slot per
-attribute its code sets on ``self``, so the methods reach their own state in the instance's struct, not
-through ``getattr`` and the instance dict, which in compiled code costs about a third of the loop's time
-(the interpreter specialises attribute access; Cython's generic call does not). ``tests/test_compiled_copy.py``
-runs lock-step loops both ways and compares their telemetry to the last digit. About 1.8x the package's
-speed on this VM (README, Measured figures).
+Their plain classes become extension types (:func:`extension_types`): an augmenting ``.pxd`` written beside
+the module for the build gives each an object slot per attribute its code sets on ``self``, so the methods
+reach their own state in the instance's struct, not through ``getattr`` and the instance dict, which in
+compiled code cost about a third of the loop's time (the interpreter specialises attribute access; Cython's
+generic call does not). And the code the codec and the steady filter generate at load time is compiled too
+(:func:`write_generated`, run through :mod:`hil.generated`). ``--plain`` does neither. ``tests/
+test_compiled_copy.py`` runs lock-step loops both ways and compares their telemetry to the last digit. About
+1.9x the package's speed on this VM (README, Measured figures).
 
 It is a copy, not the checkout: in an in-place install a compiled module beside its ``.py`` would be imported
 instead of it, so an edit of the source would silently not run until the next build. Here the copy is made
