@@ -17,7 +17,7 @@ from pathlib import Path
 
 import can
 import pytest
-from hypothesis import HealthCheck, assume, event, given, settings
+from hypothesis import HealthCheck, assume, event, example, given, settings
 from hypothesis import strategies as st
 
 from firmware_sim.driver import MotorDriver
@@ -163,6 +163,7 @@ foreign_frames = st.one_of(
 
 @settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(palette=st.lists(foreign_frames, min_size=1, max_size=40), per_cycle=st.integers(2, 6))
+@example(palette=[message(12558, b"\x00\x00\x01\x0b\x0e\xee", extended=True)], per_cycle=6)  # a 98 % bus
 def test_a_flood_of_foreign_frames_is_dropped_frame_for_frame_and_the_balance_holds(palette: list[can.Message],
                                                                                      per_cycle: int):
     injected: Counter[str] = Counter()
@@ -176,7 +177,13 @@ def test_a_flood_of_foreign_frames_is_dropped_frame_for_frame_and_the_balance_ho
     s, f = res.summary, res.summary["frames"]
     assert s["balanced"], s["reason"]
     assert sum(injected.values()) == per_cycle * s["cycles"]  # 2-6 kframes/s on top of the loop's 2.2 kframes/s
-    assert f["controller"]["dropped"] == dict(injected)
+    # six long 29-bit frames a ms fill the bus to 98 %: an encoder sample then waits behind them past the next
+    # deadline now and then, and the controller's innovation gate may hold back the odd late one (its own
+    # check, counted apart); every foreign frame is dropped as what it is
+    dropped = dict(f["controller"]["dropped"])
+    gated = dropped.pop("innovation_gate", 0)
+    assert dropped == dict(injected)
+    assert gated <= 0.01 * s["cycles"], gated
     assert f["rig"]["dropped"] == dict(injected)
     assert f["controller"]["received"]["EncoderSample"] == f["rig"]["sent"]["EncoderSample"]
     assert res.rig.driver.trips == 0
