@@ -240,52 +240,48 @@ cdef tuple _phi(double z, bint all_three):
 
 
 cdef unsigned int _CRC15_POLY = 0x4599
-# a byte at a time: the CRC-15 register after 8 more bits, and the stuffing of 8 more bits from each of the 9
-# states (0: no bit yet; 1 + 4 * last + run - 1: a run of ``run`` (1-4) bits of value ``last``)
+# firmware_sim.bus_timing's byte tables, taken by use_tables: the CRC-15 register a byte on, and bit stuffing
+# 8 (7) bits on from each state (last bit * 5 + run length, 0 at the start): stuff bits * 16 + the next state
 cdef unsigned short _CRC15_BYTE[256]
-cdef unsigned char _STUFF_NEXT[9][256]
-cdef unsigned char _STUFF_COUNT[9][256]
+cdef unsigned char _STUFF8[10 * 256]
+cdef unsigned char _STUFF7[10 * 128]
+cdef bint _have_tables = False
 
 
-cdef inline unsigned int _stuff_bits(unsigned int value, int nbits, unsigned int state, unsigned int* stuff) noexcept:
-    """The stuffing state after the ``nbits`` low bits of ``value`` (most significant first) from ``state``,
-    counting the stuff bits they need into ``stuff``. A run of 5 equal bits takes a stuff bit of the other
-    value, which starts a run of its own."""
-    cdef unsigned int bit, last = (state - 1) >> 2 if state else 0, run = ((state - 1) & 3) + 1 if state else 0
-    cdef int j
-    for j in range(nbits - 1, -1, -1):
-        bit = (value >> j) & 1
-        if run and bit == last:
-            run += 1
-        else:
-            last, run = bit, 1
-        if run == 5:
-            stuff[0] += 1
-            last, run = 1 - bit, 1
-    return 1 + 4 * last + run - 1
+def use_tables(crc15, stuff8, stuff7):
+    """Take ``firmware_sim.bus_timing``'s ``_CRC15``, ``_STUFF`` and ``_STUFF7``: the bit count walks the same
+    tables as its Python original (bus_timing calls this when it loads)."""
+    global _have_tables
+    if len(crc15) != 256 or len(stuff8) != 10 * 256 or len(stuff7) != 10 * 128:
+        raise ValueError("use_tables: 256 CRC entries and 10 stuffing rows of 256 and of 128 expected")
+    cdef Py_ssize_t k
+    for k in range(256):
+        _CRC15_BYTE[k] = crc15[k]
+    for k in range(10 * 256):
+        _STUFF8[k] = stuff8[k]
+    for k in range(10 * 128):
+        _STUFF7[k] = stuff7[k]
+    _have_tables = True
 
 
-cdef void _init_tables() noexcept:
-    cdef unsigned int i, k, crc, st, stuff
-    for i in range(256):
-        crc = i << 7
-        for k in range(8):
-            crc = ((crc << 1) ^ _CRC15_POLY) if crc & 0x4000 else crc << 1
-        _CRC15_BYTE[i] = crc & 0x7FFF
-        for st in range(9):
-            stuff = 0
-            _STUFF_NEXT[st][i] = _stuff_bits(i, 8, st, &stuff)
-            _STUFF_COUNT[st][i] = stuff
-
-
-_init_tables()
+cdef inline unsigned int _stuff_bit(unsigned int state, unsigned int bit, unsigned int* stuff) noexcept:
+    """``firmware_sim.bus_timing._stuff_bit``: the state after one more bit; a stuff bit it needs is counted into
+    ``stuff`` (after five equal bits one of the other value, which starts a run of its own)."""
+    cdef unsigned int last = state // 5, run = state % 5
+    run = run + 1 if run and bit == last else 1
+    if run == 5:
+        stuff[0] += 1
+        return (1 - bit) * 5 + 1
+    return bit * 5 + run
 
 
 def data_frame_bits(arbitration_id, data):
     """Bits an 11-bit classic data frame with payload ``data`` (bytes-like, <= 8 bytes) occupies the bus:
     start of frame through interframe space, its real stuff bits included (longer payloads go to
-    :func:`firmware_sim.bus_timing.frame_bits`). The header and the CRC a bit at a time, the data a byte at a
-    time through tables."""
+    :func:`firmware_sim.bus_timing.frame_bits`). The header a bit at a time, the data and the CRC a byte at a
+    time through bus_timing's tables (:func:`use_tables`)."""
+    if not _have_tables:
+        raise RuntimeError("firmware_sim._accel.use_tables was never called (importing firmware_sim.bus_timing does)")
     cdef bytes payload = data if type(data) is bytes else bytes(data)
     cdef Py_ssize_t n = len(payload)
     if n > 8:
@@ -294,16 +290,19 @@ def data_frame_bits(arbitration_id, data):
     cdef const unsigned char* p = payload
     # SOF, ID, RTR, IDE, r0 (all dominant but the ID), DLC: 19 bits, most significant first
     cdef unsigned int head = (<unsigned int>(arbitration_id & 0x7FF) << 7) | <unsigned int>n
-    cdef unsigned int crc = 0, bit, stuff = 0, state
+    cdef unsigned int crc = 0, bit, stuff = 0, state = 0, e
     cdef int j
     cdef Py_ssize_t m
     for j in range(18, -1, -1):
         bit = (head >> j) & 1
         crc = ((crc << 1) & 0x7FFF) ^ (_CRC15_POLY if bit ^ ((crc >> 14) & 1) else 0)
-    state = _stuff_bits(head, 19, 0, &stuff)
+        state = _stuff_bit(state, bit, &stuff)
     for m in range(n):
         crc = ((crc << 8) & 0x7FFF) ^ _CRC15_BYTE[((crc >> 7) ^ p[m]) & 0xFF]
-        stuff += _STUFF_COUNT[state][p[m]]
-        state = _STUFF_NEXT[state][p[m]]
-    _stuff_bits(crc, 15, state, &stuff)
+        e = _STUFF8[state * 256 + p[m]]
+        stuff += e >> 4
+        state = e & 15
+    e = _STUFF8[state * 256 + (crc >> 7)]  # the CRC's 15 bits: its top 8, then its low 7
+    stuff += e >> 4
+    stuff += _STUFF7[(e & 15) * 128 + (crc & 0x7F)] >> 4
     return 19 + 8 * n + 15 + stuff + 13

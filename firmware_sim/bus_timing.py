@@ -255,7 +255,8 @@ def data_frame_bits(arbitration_id: int, data: bytes) -> int:
 
 
 python_data_frame_bits = data_frame_bits
-if accel.kernels is not None:  # the same count compiled, a bit at a time (the tests hold the two equal)
+if accel.kernels is not None:  # the same count compiled, through these tables (the tests hold the two equal)
+    accel.kernels.use_tables(_CRC15, _STUFF, _STUFF7)
     data_frame_bits = accel.kernels.data_frame_bits
 
 
