@@ -10,7 +10,7 @@ annotations left as annotations (``annotation_typing=False``), so every function
 Their plain classes become extension types (:func:`extension_types`): an augmenting ``.pxd`` written beside
 the module for the build gives each an object slot per attribute its code sets on ``self``, so the methods
 reach their own state in the instance's struct, not through ``getattr`` and the instance dict, which in
-compiled code cost about a third of the loop's time (the interpreter specialises attribute access; Cython's
+compiled code cost about a quarter of the loop's time (the interpreter specialises attribute access; Cython's
 generic call does not). And the code the codec and the steady filter generate at load time is compiled too
 (:func:`write_generated`, run through :mod:`hil.generated`). ``--plain`` does neither. ``tests/
 test_compiled_copy.py`` runs lock-step loops both ways and compares their telemetry to the last digit. About
